@@ -1,0 +1,88 @@
+"""Atomic file writes and image I/O shared by every stage.
+
+Every file opa writes goes to a temporary name in the same folder and is then
+renamed over the target, so an interrupted job never leaves a half-written
+file that a resumed job would trust.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | Path, obj: Any, indent: int | None = 1) -> Path:
+    return atomic_write_text(path, json.dumps(obj, indent=indent) + "\n")
+
+
+def read_json(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+    """PNG bytes of an RGB (H, W, 3) or grey (H, W) uint8 array; deterministic."""
+    if rgb.ndim == 3:
+        rgb = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", rgb)
+    if not ok:
+        raise ValueError("could not encode PNG")
+    return buf.tobytes()
+
+
+def write_image(path: str | Path, rgb: np.ndarray) -> Path:
+    """Write an RGB uint8 image atomically; the format follows the suffix (.png, .jpg)."""
+    path = Path(path)
+    if path.suffix.lower() == ".png":
+        return atomic_write_bytes(path, encode_png(rgb))
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if rgb.ndim == 3 else rgb
+    ok, buf = cv2.imencode(path.suffix, bgr)
+    if not ok:
+        raise ValueError(f"{path}: could not encode image")
+    return atomic_write_bytes(path, buf.tobytes())
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """An image file as RGB uint8 (H, W, 3); a clear error when it cannot be read."""
+    path = Path(path)
+    data = np.fromfile(str(path), dtype=np.uint8) if path.exists() else None
+    if data is None:
+        raise FileNotFoundError(f"{path}: no such image")
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if img is None:
+        raise ValueError(f"{path}: not a readable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def commit_dir(tmp: Path, final: Path) -> None:
+    """Move a fully written folder into place; a stale target is replaced."""
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)

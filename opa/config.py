@@ -8,6 +8,7 @@ config beside a run's outputs so the run can be repeated.
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import types
 import typing
@@ -107,6 +108,40 @@ def _build(cls: type[T], values: dict[str, Any], where: str = "") -> T:
     except (TypeError, ValueError) as err:
         raise ConfigError(f"{where or cls.__name__}: {err}") from err
     return obj
+
+
+def option(default: Any, help: str) -> Any:
+    """A dataclass field with the help text its command-line flag shows."""
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+def add_flags(parser: argparse.ArgumentParser, cls: type, skip: Iterable[str] = ()) -> None:
+    """One ``--flag`` per field of ``cls`` (``min_height`` -> ``--min-height``), default unset.
+
+    Unset flags leave the config file's value alone; set ones override it.
+    """
+    group = parser.add_argument_group(f"settings ({cls.__name__}; also as key=value)")
+    for f, tp in _field_types(cls).items():
+        if f in skip:
+            continue
+        flag = "--" + f.replace("_", "-")
+        meta = next(x for x in dataclasses.fields(cls) if x.name == f)
+        help_ = f"{meta.metadata.get('help', '')} (default: {meta.default})".strip().replace("%", "%%")
+        if tp is bool:
+            group.add_argument(flag, dest=f, action=argparse.BooleanOptionalAction, default=None, help=help_)
+        else:
+            group.add_argument(flag, dest=f, default=None, metavar=f.upper(), help=help_)
+
+
+def flag_overrides(args: argparse.Namespace, cls: type) -> dict[str, Any]:
+    """The fields of ``cls`` given as flags, parsed as YAML values (``--videos 20`` -> 20)."""
+    out = {}
+    for f in _field_types(cls):
+        v = getattr(args, f, None)
+        if v is None:
+            continue
+        out[f] = yaml.safe_load(v) if isinstance(v, str) and v.strip() else v
+    return out
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

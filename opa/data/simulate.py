@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from opa import config as config_lib  # noqa: E402
+from opa.config import option  # noqa: E402
 from opa.data import store  # noqa: E402
 from opa.io import encode_png  # noqa: E402
 
@@ -48,24 +49,24 @@ GAP = 1e-3  # vertical clearance between stacked objects, so nothing starts inte
 class SimConfig:
     """Settings of ``opa simulate``; ``configs/simulate*.yaml`` hold presets."""
 
-    videos: int = 20
-    frames: int = 32
-    size: int = 224
-    min_height: int = 2
-    max_height: int = 6
-    shapes: Literal["blocks", "ccs"] = "blocks"  # blocks: cuboids only; ccs: cuboids, cylinders, spheres
-    look: Literal["easy", "hard"] = "easy"
-    stable_fraction: float = 0.0  # share of stacks built without a violation (they stay up)
-    vpsf_fraction: float = 0.5  # in ccs scenes, share of unstable stacks that fail by a non-flat support
-    unique_colors: bool = True
-    timestep: float = 0.003
-    steps_per_frame: int = 42
-    fovy: float = 45.0
-    elevation: float = 15.0  # camera looks down at this many degrees
-    seed: int = 0
-    splits: str = "0.8,0.1,0.1"
-    workers: int = 1
-    shard: str | None = None  # "I/N": render videos with index % N == I
+    videos: int = option(20, "number of videos in the whole dataset (all shards)")
+    frames: int = option(32, "frames per video")
+    size: int = option(224, "rendered image size in pixels (square)")
+    min_height: int = option(2, "fewest objects in a stack")
+    max_height: int = option(6, "most objects in a stack")
+    shapes: Literal["blocks", "ccs"] = option("blocks", "blocks: cuboids only; ccs: cuboids, cylinders, spheres")
+    look: Literal["easy", "hard"] = option("easy", "easy: fixed textures and light; hard: randomised per video, camera jitter")
+    stable_fraction: float = option(0.0, "share of stacks built without a violation (they stay up)")
+    vpsf_fraction: float = option(0.5, "in ccs scenes, share of unstable stacks that fail by a non-flat support")
+    unique_colors: bool = option(True, "every object of a stack a different colour")
+    timestep: float = option(0.003, "physics timestep in seconds")
+    steps_per_frame: int = option(42, "physics steps between frames")
+    fovy: float = option(45.0, "camera vertical field of view in degrees")
+    elevation: float = option(15.0, "camera looks down at this many degrees")
+    seed: int = option(0, "run seed; video i is seeded from (seed, i)")
+    splits: str = option("0.8,0.1,0.1", "train,val,test fractions")
+    workers: int = option(1, "parallel rendering processes")
+    shard: str | None = option(None, "I/N: render only videos with index % N == I (cluster array jobs)")
 
     def __post_init__(self) -> None:
         if not 1 <= self.min_height <= self.max_height:

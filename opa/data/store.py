@@ -32,6 +32,7 @@ from __future__ import annotations
 import os
 import shutil
 import uuid
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -59,6 +60,7 @@ class VideoRecord:
     height: int
     width: int
     has_gt: bool
+    num_objects: int | None = None  # objects in the ground truth, when there is one
 
 
 # ---------------------------------------------------------------- masks and boxes
@@ -75,7 +77,10 @@ def decode_mask(rle: dict[str, Any]) -> np.ndarray:
     counts = rle["counts"]
     if isinstance(counts, str):
         counts = counts.encode("ascii")
-    return mask_utils.decode({"size": list(rle["size"]), "counts": counts}).astype(bool)
+    with warnings.catch_warnings():
+        # pycocotools 2.0 predates numpy 2's __array__(copy=...) and warns on every call.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return mask_utils.decode({"size": list(rle["size"]), "counts": counts}).astype(bool)
 
 
 def mask_box(mask: np.ndarray) -> list[int] | None:
@@ -102,16 +107,14 @@ def assign_splits(n: int, fractions: Sequence[float], seed: int) -> list[str]:
 
     Depends only on (n, fractions, seed), so every shard of a job agrees.
     """
-    counts = [int(round(f * n)) for f in fractions]
-    counts[0] = n - sum(counts[1:])
+    # Cut at rounded cumulative boundaries: counts are never negative and sum to n.
+    bounds = [0] + [int(round(n * x)) for x in np.cumsum(fractions)[:-1]] + [n]
     order = np.random.default_rng(np.random.SeedSequence([seed, 0x5A17])).permutation(n)
-    names = [None] * n
-    start = 0
-    for split, c in zip(SPLITS, counts):
-        for i in order[start:start + c]:
+    names = [""] * n
+    for split, lo, hi in zip(SPLITS, bounds[:-1], bounds[1:]):
+        for i in order[lo:hi]:
             names[int(i)] = split
-        start += c
-    return names  # type: ignore[return-value]
+    return names
 
 
 # ---------------------------------------------------------------- writing
@@ -158,7 +161,8 @@ def write_video(
             if len(gt["frames"]) != n:
                 raise ValueError(f"{name}: ground truth has {len(gt['frames'])} frames, video has {n}")
             atomic_write_json(tmp / "gt.json", gt, indent=None)
-        info = dict(meta, name=name, num_frames=n, height=int(size[0]), width=int(size[1]), has_gt=gt is not None)
+        info = dict(meta, name=name, num_frames=n, height=int(size[0]), width=int(size[1]), has_gt=gt is not None,
+                    num_objects=len(gt["objects"]) if gt is not None else None)
         atomic_write_json(tmp / "video.json", info)
         commit_dir(tmp, final)
     except BaseException:
@@ -186,7 +190,7 @@ def write_manifest(root: Path, **extra: Any) -> dict[str, Any]:
         if d.name.startswith(".") or not (d / "video.json").is_file():
             continue
         info = read_json(d / "video.json")
-        videos.append({k: info[k] for k in ("name", "split", "num_frames", "height", "width", "has_gt")})
+        videos.append({k: info.get(k) for k in ("name", "split", "num_frames", "height", "width", "has_gt", "num_objects")})
     sizes = sorted({(v["height"], v["width"]) for v in videos})
     manifest = {
         "format": FORMAT,

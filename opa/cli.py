@@ -1,0 +1,119 @@
+"""The ``opa`` command: one subcommand per stage of the method.
+
+Every stage takes its settings from a dataclass config: defaults, then
+``--config FILE.yaml``, then ``--flags``, then ``key=value`` overrides, and
+saves the resolved config beside its outputs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from opa import config as config_lib
+
+
+def _resolve(cls: type, args: argparse.Namespace):
+    """Config of a stage from its file, flags and ``key=value`` overrides (in that order)."""
+    overrides = config_lib.parse_overrides(args.overrides)
+    overrides = {**config_lib.flag_overrides(args, cls), **overrides}
+    return config_lib.load(cls, args.config, overrides)
+
+
+def _add_config_args(p: argparse.ArgumentParser, cls: type, skip: Sequence[str] = ()) -> None:
+    p.add_argument("--config", type=Path, default=None, help="YAML config file (see configs/)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="settings overriding the config file")
+    config_lib.add_flags(p, cls, skip)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from opa.data.simulate import SimConfig, simulate
+
+    cfg = _resolve(SimConfig, args)
+    result = simulate(cfg, args.out)
+    print(
+        f"{args.out}: rendered {result['rendered']} video(s) ({result['frames']} frames, "
+        f"{result['fps']:.1f} frames/s), {result['skipped']} already done"
+    )
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from opa.data.importers import ImportConfig, import_source
+
+    cfg = _resolve(ImportConfig, args)
+    summary = import_source(args.src, args.out, cfg)
+    print(
+        f"{args.out}: imported {len(summary['imported'])} video(s), "
+        f"{len(summary['resumed'])} already done, {len(summary['skipped'])} skipped"
+    )
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from opa.data.inspect import format_summary, summarize
+
+    summary = summarize(args.data)
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from opa.data.importers import ImportConfig
+    from opa.data.simulate import SimConfig
+
+    parser = argparse.ArgumentParser(
+        prog="opa",
+        description="Object-centric video prediction without annotation (OPA).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("simulate", help="render ShapeStacks-style falling block stacks with MuJoCo",
+                       description="Render falling block stacks (ShapeStacks-style) with ground truth kept for "
+                                   "evaluation. Resumes an interrupted run; --shard I/N renders one slice.")
+    p.add_argument("out", type=Path, metavar="OUT", help="dataset folder to write")
+    _add_config_args(p, SimConfig)
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("import", help="import videos, frame folders or a ShapeStacks (CVP) release",
+                       description="Import a video file, a folder of videos, a folder of frame images, or a "
+                                   "ShapeStacks release in the CVP/OPA layout into a dataset folder.")
+    p.add_argument("src", type=Path, metavar="SRC", help="video file, folder of videos or frames, or CVP release")
+    p.add_argument("out", type=Path, metavar="OUT", help="dataset folder to write")
+    _add_config_args(p, ImportConfig)
+    p.set_defaults(func=cmd_import)
+
+    p = sub.add_parser("inspect", help="summarise a dataset folder",
+                       description="Videos and frames per split, frame size, annotations, objects per video.")
+    p.add_argument("data", type=Path, metavar="DATA", help="dataset folder")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_inspect)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    # key=value overrides may come after flags, which argparse's positional
+    # matching would reject; collect them from the leftovers.
+    args, extra = parser.parse_known_args(argv)
+    stray = [e for e in extra if e.startswith("-") or "=" not in e]
+    if stray:
+        parser.error(f"unrecognized arguments: {' '.join(stray)}")
+    if extra:
+        args.overrides = list(getattr(args, "overrides", [])) + extra
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except (ValueError, FileNotFoundError) as err:
+        # Bad input is the user's to fix: one clear line, no traceback.
+        print(f"opa {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"opa {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

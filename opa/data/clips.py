@@ -1,0 +1,182 @@
+"""Clips of a dataset for the learning stages: context frames + horizon frames.
+
+The paper's protocol (method notes): frames rendered at 224 px are resized
+bilinearly to 112 px, values in [0, 1]; one clip per video starting at frame
+4 with stride 2, one context frame and three predicted frames (4, 6, 8, 10).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from opa.config import option
+from opa.data import store
+
+
+@dataclass
+class ClipConfig:
+    start: int = option(4, "first context frame of a clip (fixed starts)")
+    stride: int = option(2, "frames between consecutive clip frames")
+    context: int = option(1, "input frames")
+    horizon: int = option(3, "predicted frames")
+    size: int = option(112, "model resolution in pixels (square)")
+    starts: Literal["fixed", "random", "all"] = option(
+        "fixed", "fixed: one clip per video at `start`; random: one per video at a random start; all: every start")
+
+    def __post_init__(self) -> None:
+        if self.start < 0 or self.stride < 1 or self.context < 1 or self.horizon < 0 or self.size < 8:
+            raise ValueError(f"invalid clip settings: {self}")
+
+    @property
+    def length(self) -> int:
+        return self.context + self.horizon
+
+    @property
+    def span(self) -> int:
+        """Frames of the video a clip covers, first to last inclusive."""
+        return (self.length - 1) * self.stride + 1
+
+
+def clip_indices(start: int, cfg: ClipConfig) -> list[int]:
+    """Video frame indices of the clip that starts at ``start``."""
+    return [start + k * cfg.stride for k in range(cfg.length)]
+
+
+def valid_starts(num_frames: int, cfg: ClipConfig) -> list[int]:
+    """Starts whose whole clip lies inside a video of ``num_frames`` frames."""
+    if cfg.starts == "fixed":
+        return [cfg.start] if cfg.start + cfg.span <= num_frames else []
+    return list(range(0, num_frames - cfg.span + 1))
+
+
+def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:
+    if frame.shape[:2] == (size, size):
+        return frame
+    return cv2.resize(frame, (size, size), interpolation=cv2.INTER_LINEAR)
+
+
+def _gt_tensors(gt: dict[str, Any], indices: list[int], height: int, width: int, size: int) -> dict[str, torch.Tensor]:
+    """Ground truth of the clip's frames at model resolution, (T, O, ...) per field."""
+    sx, sy = size / width, size / height
+    scale = np.array([sx, sy, sx, sy], dtype=np.float32)
+    n_obj = len(gt["objects"])
+    t = len(indices)
+    boxes = np.zeros((t, n_obj, 4), np.float32)
+    centers = np.zeros((t, n_obj, 2), np.float32)
+    visible = np.zeros((t, n_obj), bool)
+    masks = np.zeros((t, n_obj, size, size), bool)
+    has_masks = True
+    for ti, fi in enumerate(indices):
+        for k, obj in enumerate(gt["frames"][fi]):
+            visible[ti, k] = bool(obj["visible"])
+            centers[ti, k] = np.asarray(obj["center"], np.float32) * scale[:2]
+            if obj["box"] is not None:
+                boxes[ti, k] = np.asarray(obj["box"], np.float32) * scale
+            if obj.get("mask") is None:
+                has_masks = False
+            elif obj["visible"]:
+                m = store.decode_mask(obj["mask"]).astype(np.float32)
+                masks[ti, k] = cv2.resize(m, (size, size), interpolation=cv2.INTER_AREA) >= 0.5
+    out = {
+        "boxes": torch.from_numpy(boxes),
+        "centers": torch.from_numpy(centers),
+        "visible": torch.from_numpy(visible),
+        "ids": torch.tensor([o["id"] for o in gt["objects"]], dtype=torch.long),
+    }
+    if has_masks:
+        out["masks"] = torch.from_numpy(masks)
+    return out
+
+
+class ClipDataset(Dataset):
+    """Clips of one split: ``frames`` (T, 3, S, S) float in [0, 1], ``indices``, ``video``, ``gt``.
+
+    ``gt`` (when the video has ground truth and ``with_gt``) holds per clip frame
+    and object: ``boxes`` (x0, y0, x1, y1 at model resolution), ``centers``,
+    ``visible``, ``ids`` and, where the source has them, ``masks``. It is for
+    evaluation; the training stages must not read it.
+    """
+
+    def __init__(self, root: str | Path, split: str, cfg: ClipConfig | None = None, with_gt: bool = True,
+                 seed: int = 0):
+        self.cfg = cfg or ClipConfig()
+        self.store = store.Store(root)
+        self.with_gt = with_gt
+        self.seed = seed
+        self.epoch = 0
+        self.items: list[tuple[store.VideoRecord, list[int]]] = []
+        self.too_short: list[str] = []
+        for rec in self.store.videos(split):
+            starts = valid_starts(rec.num_frames, self.cfg)
+            if not starts:
+                self.too_short.append(rec.name)
+            elif self.cfg.starts == "all":
+                self.items.extend((rec, [s]) for s in starts)
+            else:
+                self.items.append((rec, starts))
+
+    def set_epoch(self, epoch: int) -> None:
+        """Random starts are drawn from (seed, epoch, index), so runs repeat."""
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def start_of(self, i: int) -> int:
+        rec, starts = self.items[i]
+        if len(starts) == 1:
+            return starts[0]
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        return int(starts[rng.integers(len(starts))])
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        rec, _ = self.items[i]
+        start = self.start_of(i)
+        indices = clip_indices(start, self.cfg)
+        frames = np.stack([resize_frame(self.store.read_frame(rec.name, fi), self.cfg.size) for fi in indices])
+        item: dict[str, Any] = {
+            "frames": torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0),
+            "indices": torch.tensor(indices, dtype=torch.long),
+            "video": rec.name,
+            "gt": None,
+        }
+        if self.with_gt and rec.has_gt:
+            gt = self.store.ground_truth(rec.name)
+            item["gt"] = _gt_tensors(gt, indices, rec.height, rec.width, self.cfg.size)
+        return item
+
+
+def collate_clips(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack clips into a batch; ground truth padded to the most objects, with ``valid``."""
+    batch: dict[str, Any] = {
+        "frames": torch.stack([it["frames"] for it in items]),
+        "indices": torch.stack([it["indices"] for it in items]),
+        "video": [it["video"] for it in items],
+        "gt": None,
+    }
+    gts = [it["gt"] for it in items]
+    if all(g is not None for g in gts):
+        n = max(g["ids"].shape[0] for g in gts)
+        out: dict[str, torch.Tensor] = {}
+        keys = set.intersection(*(set(g) for g in gts))
+        for key in keys:
+            padded = []
+            for g in gts:
+                v = g[key]
+                dim = 0 if key == "ids" else 1
+                pad = n - v.shape[dim]
+                if pad:
+                    shape = list(v.shape)
+                    shape[dim] = pad
+                    v = torch.cat([v, torch.zeros(shape, dtype=v.dtype)], dim=dim)
+                padded.append(v)
+            out[key] = torch.stack(padded)
+        out["valid"] = torch.stack([torch.arange(n) < g["ids"].shape[0] for g in gts])
+        batch["gt"] = out
+    return batch

@@ -1,0 +1,529 @@
+"""Import real videos into the opa dataset layout (see :mod:`opa.data.store`).
+
+``import_source`` detects what SRC is and writes one dataset video per source
+video (or per clip of it):
+
+* a video file (.mp4 .avi .mov .webm .mkv), or a folder searched recursively
+  for them, decoded with PyAV one frame at a time;
+* a folder of frame images (.png .jpg .jpeg .bmp, natural order), or a folder
+  whose subfolders each hold frame images (one video per subfolder);
+* the ShapeStacks release in the CVP/OPA layout (``frc_35/<video>/rgb-cam_1-NN.jpg``
+  with ``cam_1.npy`` object centres and ``splits/<name>/{train,eval,test}.txt``),
+  whose centres become CVP's fixed square boxes as ground truth.
+
+Every video is written atomically by ``store.write_video``, so an interrupted
+import resumes by skipping the finished folders without reading their source.
+A source that cannot be read is reported and skipped; it never stops the rest.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from itertools import chain, islice
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import av
+import cv2
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from opa import config as opa_config
+from opa.config import option
+from opa.data import store
+from opa.io import read_image, read_json
+
+VIDEO_EXTS = {".mp4", ".avi", ".mov", ".webm", ".mkv"}
+IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp"}
+CVP_FRAMES = "frc_35"
+CVP_GLOB = "rgb-cam_1-*.jpg"
+CVP_CENTRES = "cam_1.npy"
+CVP_SPLIT_FILES = (("train", "train"), ("eval", "val"), ("test", "test"))
+CVP_REFERENCE_WIDTH = 224  # CVP's box half-size of 35 px is defined at this frame width
+
+Log = Callable[[str], None]
+Frames = Iterator[tuple[int, np.ndarray]]  # (original frame index, RGB uint8 frame)
+
+
+@dataclass
+class ImportConfig:
+    size: int | None = option(None, "resize frames to SIZE x SIZE; unset keeps the first video's size")
+    every: int = option(1, "keep every k-th frame")
+    clip_length: int | None = option(None, "cut videos into non-overlapping clips of this many kept frames")
+    min_frames: int = option(11, "skip videos/clips shorter than this (paper clip: start 4 + stride 2 x 3 steps)")
+    splits: str = option("0.8,0.1,0.1", "train,val,test fractions for sources without their own splits")
+    seed: int = option(0, "seeds the split assignment")
+    cvp_split: str | None = option(None, "CVP layout: which splits/<name>/ to use; unset = the only one")
+    box_half: float = option(35.0, "CVP's square box half-size in px at 224 px, scaled with the frame")
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+def check_config(cfg: ImportConfig) -> None:
+    """Reject settings that would silently produce an empty or odd dataset."""
+    if cfg.size is not None and cfg.size < 1:
+        raise ValueError(f"size must be a positive number of pixels, got {cfg.size}")
+    if cfg.every < 1:
+        raise ValueError(f"every must be >= 1, got {cfg.every}")
+    if cfg.min_frames < 1:
+        raise ValueError(f"min_frames must be >= 1, got {cfg.min_frames}")
+    if cfg.clip_length is not None and cfg.clip_length < cfg.min_frames:
+        raise ValueError(
+            f"clip_length={cfg.clip_length} is shorter than min_frames={cfg.min_frames}: every clip would be skipped"
+        )
+    if cfg.box_half <= 0:
+        raise ValueError(f"box_half must be positive, got {cfg.box_half}")
+    store.parse_splits(cfg.splits)
+
+
+# ---------------------------------------------------------------- names and sorting
+
+
+def natural_key(path: Path | str) -> list[Any]:
+    """Sort key that puts frame2 before frame10 (digit runs compare as numbers)."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(path))]
+
+
+def sanitise(name: str) -> str:
+    """A folder-safe video name: only [A-Za-z0-9_.-]; no leading dot, which the store treats as hidden."""
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+    if name.startswith("."):
+        name = "_" + name[1:]
+    return name or "video"
+
+
+def unique_names(names: Iterable[str]) -> list[str]:
+    """Sanitised names with ``_2``, ``_3``... appended where two sources would share one."""
+    seen: set[str] = set()
+    out = []
+    for raw in names:
+        base = name = sanitise(raw)
+        k = 2
+        while name in seen:
+            name, k = f"{base}_{k}", k + 1
+        seen.add(name)
+        out.append(name)
+    return out
+
+
+def clip_name(base: str, index: int) -> str:
+    return f"{base}_c{index:03d}"
+
+
+# ---------------------------------------------------------------- detecting the source
+
+
+def _visible(path: Path) -> bool:
+    return not path.name.startswith(".")
+
+
+def _files(folder: Path, exts: set[str], recursive: bool = False) -> list[Path]:
+    pattern = folder.rglob("*") if recursive else folder.iterdir()
+    found = [p for p in pattern if p.is_file() and p.suffix.lower() in exts and _visible(p)]
+    return sorted(found, key=lambda p: natural_key(p.relative_to(folder)))
+
+
+def _subfolders(folder: Path) -> list[Path]:
+    return sorted((d for d in folder.iterdir() if d.is_dir() and _visible(d)), key=natural_key)
+
+
+def _cvp_videos(folder: Path) -> list[Path]:
+    return [d for d in _subfolders(folder) if any(d.glob(CVP_GLOB))]
+
+
+def _cvp_layout(src: Path) -> tuple[Path, Path] | None:
+    """(frames folder, splits folder) when SRC is the CVP release root or its frc_35/ folder."""
+    if (src / CVP_FRAMES).is_dir():
+        return src / CVP_FRAMES, src / "splits"
+    if _cvp_videos(src):
+        for splits in (src / "splits", src.parent / "splits"):
+            if splits.is_dir():
+                return src, splits
+    return None
+
+
+def detect(src: Path) -> tuple[str, list[Path], Path | None]:
+    """What SRC holds: (kind, source paths, CVP splits folder or None).
+
+    kind is "video-file" (paths are video files), "frames" (paths are frame
+    folders) or "cvp" (paths are CVP video folders).
+    """
+    if not src.exists():
+        raise FileNotFoundError(f"{src}: no such file or folder")
+    if src.is_file():
+        if src.suffix.lower() in VIDEO_EXTS:
+            return "video-file", [src], None
+        raise ValueError(f"{src}: not a video file (expected one of {', '.join(sorted(VIDEO_EXTS))})")
+    cvp = _cvp_layout(src)
+    if cvp is not None:
+        return "cvp", _cvp_videos(cvp[0]), cvp[1]
+    videos = _files(src, VIDEO_EXTS, recursive=True)
+    if videos:
+        return "video-file", videos, None
+    if _files(src, IMAGE_EXTS):
+        return "frames", [src], None
+    folders = [d for d in _subfolders(src) if _files(d, IMAGE_EXTS)]
+    if folders:
+        return "frames", folders, None
+    raise ValueError(
+        f"{src}: found no video files ({', '.join(sorted(VIDEO_EXTS))}), no frame images "
+        f"({', '.join(sorted(IMAGE_EXTS))}) in it or its subfolders, and no CVP {CVP_FRAMES}/ layout"
+    )
+
+
+# ---------------------------------------------------------------- splits
+
+
+def _cvp_split_dir(splits: Path, wanted: str | None) -> Path:
+    """The splits/<name>/ folder to use; an error lists the choices when it is ambiguous."""
+    if not splits.is_dir():
+        raise ValueError(f"{splits}: CVP layout without a splits/ folder")
+    names = [d.name for d in _subfolders(splits)]
+    if wanted is not None:
+        if wanted not in names:
+            raise ValueError(f"{splits}: no split {wanted!r}; available: {', '.join(names) or 'none'}")
+        return splits / wanted
+    if len(names) != 1:
+        listing = ", ".join(names) if names else "none"
+        raise ValueError(f"{splits}: set cvp_split to one of the split folders ({listing})")
+    return splits / names[0]
+
+
+def read_cvp_splits(folder: Path, log: Log) -> dict[str, str]:
+    """Video name -> our split ("eval" becomes "val"), from train/eval/test.txt in ``folder``."""
+    split_of: dict[str, str] = {}
+    for file_name, split in CVP_SPLIT_FILES:
+        path = folder / f"{file_name}.txt"
+        if not path.is_file():
+            log(f"{path}: missing; no videos assigned to {split}")
+            continue
+        for line in path.read_text().splitlines():
+            name = Path(line.strip()).name
+            if not name:
+                continue
+            if name in split_of and split_of[name] != split:
+                log(f"{path}: {name} is already listed as {split_of[name]}; keeping {split_of[name]}")
+                continue
+            split_of[name] = split
+    return split_of
+
+
+# ---------------------------------------------------------------- reading frames
+
+
+def _decoded(container: Any, every: int) -> Frames:
+    """Frames of an open PyAV container, decoded one at a time; closes it when done."""
+    try:
+        for i, frame in enumerate(container.decode(video=0)):
+            if i % every == 0:
+                yield i, frame.to_ndarray(format="rgb24")
+    finally:
+        container.close()
+
+
+def open_video(path: Path, every: int) -> tuple[float | None, Frames]:
+    """(fps, frames) of a video file; raises if PyAV cannot open it or it has no video stream."""
+    container = av.open(str(path))
+    try:
+        stream = container.streams.video[0]
+    except IndexError:
+        container.close()
+        raise ValueError("no video stream") from None
+    stream.thread_type = "AUTO"
+    fps = float(stream.average_rate) if stream.average_rate else None
+    return fps, _decoded(container, every)
+
+
+def read_images(paths: list[Path], every: int) -> Frames:
+    """Every k-th image as RGB (grey and RGBA become RGB); skipped files are never read."""
+    for i in range(0, len(paths), every):
+        yield i, read_image(paths[i])
+
+
+def load_centres(folder: Path, num_frames: int, log: Log) -> np.ndarray | None:
+    """CVP's (T, O, 2) normalised object centres, or None (with a message) when unusable."""
+    path = folder / CVP_CENTRES
+    if not path.is_file():
+        log(f"{path}: missing; importing {folder.name} without ground truth")
+        return None
+    try:
+        centres = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        log(f"{path}: unreadable ({err}); importing {folder.name} without ground truth")
+        return None
+    if centres.ndim != 3 or centres.shape[2] != 2 or not np.issubdtype(centres.dtype, np.number):
+        log(f"{path}: shape {centres.shape}, expected (T, objects, 2); importing {folder.name} without ground truth")
+        return None
+    if centres.shape[0] != num_frames:
+        log(f"{path}: {centres.shape[0]} frames of centres but {num_frames} images; importing {folder.name} without ground truth")
+        return None
+    return centres.astype(np.float64)
+
+
+def gt_frame(centres: np.ndarray, height: int, width: int, box_half: float) -> list[dict[str, Any]]:
+    """Ground truth of one frame: CVP's fixed square box around each projected centre.
+
+    The half-size is given at 224 px wide and scales with the stored width so
+    boxes cover the same part of the scene at any resolution.
+    """
+    h = box_half * width / CVP_REFERENCE_WIDTH
+    objects = []
+    for o, (x, y) in enumerate(centres):
+        cx, cy = float(x) * width, float(y) * height
+        objects.append({
+            "id": o + 1, "visible": True, "box": [cx - h, cy - h, cx + h, cy + h], "mask": None,
+            "center": [cx, cy], "position": None, "quaternion": None,
+        })
+    return objects
+
+
+# ---------------------------------------------------------------- writing
+
+
+def fit(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``frame`` at (height, width) ``size``: INTER_AREA to shrink (no aliasing), INTER_LINEAR to grow."""
+    height, width = size
+    if frame.shape[:2] == (height, width):
+        return frame
+    shrink = height * width < frame.shape[0] * frame.shape[1]
+    return cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def _first_only(log: Log) -> Log:
+    """A logger that passes on only its first message: one resize note per source, not per frame or clip."""
+    said: list[str] = []
+
+    def say(msg: str) -> None:
+        if not said:
+            said.append(msg)
+            log(msg)
+
+    return say
+
+
+def write_one(
+    out: Path,
+    name: str,
+    frames: Iterable[tuple[int, np.ndarray]],
+    meta: dict[str, Any],
+    centres: np.ndarray | None,
+    box_half: float,
+    dataset: dict[str, Any],
+    note_resize: Log,
+) -> None:
+    """Write one dataset video, streaming; the first frame written fixes the dataset size if unset.
+
+    ``store.write_video`` reads ``meta`` and ``gt`` only after it has consumed
+    every frame, so the kept indices and ground-truth frames recorded while
+    streaming are complete by the time they are saved.
+    """
+    kept: list[int] = []
+    gt = None if centres is None else {
+        "objects": [{"id": o + 1, "shape": None, "color": None} for o in range(centres.shape[1])],
+        "frames": [],
+    }
+
+    def stream() -> Iterator[np.ndarray]:
+        for index, frame in frames:
+            if dataset["size"] is None:
+                dataset["size"] = frame.shape[:2]
+            if frame.shape[:2] != dataset["size"]:
+                (h, w), (th, tw) = frame.shape[:2], dataset["size"]
+                note_resize(f"{meta['source']}: resizing frames from {w}x{h} to {tw}x{th}")
+                frame = fit(frame, dataset["size"])
+            kept.append(index)
+            if gt is not None:
+                gt["frames"].append(gt_frame(centres[index], frame.shape[0], frame.shape[1], box_half))
+            yield np.ascontiguousarray(frame)
+
+    store.write_video(out, name, stream(), dict(meta, source_frames=kept), gt)
+
+
+def _skip(summary: dict[str, list], source: str, reason: str, log: Log) -> None:
+    log(f"{source}: skipped, {reason}")
+    summary["skipped"].append({"source": source, "reason": reason})
+
+
+def _too_short(count: int, cfg: ImportConfig) -> str:
+    if count == 0:
+        return "no frames could be read"
+    kept = f" (keeping every {cfg.every})" if cfg.every > 1 else ""
+    return f"{count} frames{kept}, fewer than min_frames={cfg.min_frames}"
+
+
+def import_whole(out: Path, name: str, frames: Frames, meta: dict[str, Any], centres: np.ndarray | None,
+                 cfg: ImportConfig, dataset: dict[str, Any], log: Log, summary: dict[str, list]) -> None:
+    """One source as one video; only the first min_frames frames are held before writing starts."""
+    head = list(islice(frames, cfg.min_frames))
+    if len(head) < cfg.min_frames:
+        _skip(summary, meta["source"], _too_short(len(head), cfg), log)
+        return
+    write_one(out, name, chain(head, frames), meta, centres, cfg.box_half, dataset, _first_only(log))
+    summary["imported"].append(name)
+
+
+def import_clips(out: Path, base: str, frames: Frames, meta: dict[str, Any], centres: np.ndarray | None,
+                 cfg: ImportConfig, dataset: dict[str, Any], log: Log, summary: dict[str, list],
+                 done: int) -> None:
+    """One source cut into clips ``<base>_c000``...; the first ``done`` clips exist already.
+
+    A clip is written only once the next full clip is read (or the source
+    ends), so its ``last_clip`` flag is known and a resumed import can tell a
+    finished source from an interrupted one without reading it.
+    """
+    length = cfg.clip_length
+    assert length is not None
+    note_resize = _first_only(log)
+    count, clips, buffer = 0, 0, []
+    pending: list[tuple[int, np.ndarray]] | None = None
+
+    def flush(clip: list[tuple[int, np.ndarray]], index: int, last: bool) -> None:
+        if index >= done:
+            name = clip_name(base, index)
+            write_one(out, name, iter(clip), dict(meta, clip_index=index, last_clip=last),
+                      centres, cfg.box_half, dataset, note_resize)
+            summary["imported"].append(name)
+
+    for item in frames:
+        count += 1
+        buffer.append(item)
+        if len(buffer) == length:
+            if pending is not None:
+                flush(pending, clips - 1, last=False)
+            pending, buffer, clips = buffer, [], clips + 1
+    if pending is not None:
+        flush(pending, clips - 1, last=True)
+    elif count < cfg.min_frames:
+        _skip(summary, meta["source"], _too_short(count, cfg), log)
+    else:
+        _skip(summary, meta["source"], f"{count} frames, fewer than clip_length={length}", log)
+
+
+# ---------------------------------------------------------------- resuming
+
+
+def finished_outputs(out: Path, name: str, cfg: ImportConfig) -> tuple[list[str], bool]:
+    """Complete dataset videos of one source and whether that source is entirely done."""
+    if cfg.clip_length is None:
+        return ([name], True) if store.is_complete(out, name) else ([], False)
+    names = []
+    while store.is_complete(out, clip_name(name, len(names))):
+        names.append(clip_name(name, len(names)))
+    if not names:
+        return [], False
+    last = read_json(store.video_dir(out, names[-1]) / "video.json").get("last_clip", False)
+    return names, bool(last)
+
+
+def existing_size(out: Path) -> tuple[int, int] | None:
+    """Frame size (height, width) of videos already in ``out``: manifest first, else any finished folder."""
+    manifest = out / "manifest.json"
+    size = read_json(manifest).get("frame_size") if manifest.is_file() else None
+    if size:
+        first = size[0] if isinstance(size[0], list) else size
+        return int(first[0]), int(first[1])
+    for info_path in sorted((out / "videos").glob("*/video.json")):
+        info = read_json(info_path)
+        return int(info["height"]), int(info["width"])
+    return None
+
+
+def _dataset_size(out: Path, cfg: ImportConfig) -> tuple[int, int] | None:
+    """The size every stored frame must have, so one dataset never mixes frame sizes."""
+    existing = existing_size(out)
+    wanted = (cfg.size, cfg.size) if cfg.size is not None else None
+    if existing and wanted and existing != wanted:
+        raise ValueError(
+            f"{out}: already holds {existing[1]}x{existing[0]} frames, but size={cfg.size}; "
+            "use another output folder or the same size"
+        )
+    return wanted or existing
+
+
+# ---------------------------------------------------------------- the importer
+
+
+def _note_changed_config(out: Path, cfg: ImportConfig, log: Log) -> None:
+    """Resumed videos keep the settings they were made with; say so when these differ."""
+    path = out / "import.yaml"
+    try:
+        previous = yaml.safe_load(path.read_text()) if path.is_file() else None
+    except yaml.YAMLError:
+        previous = None
+    if previous is not None and previous != opa_config.to_dict(cfg):
+        log(f"{path}: the previous import used other settings; finished videos are kept as they were made")
+
+
+def _sources(kind: str, paths: list[Path], splits_dir: Path | None, cfg: ImportConfig,
+             log: Log) -> tuple[list[tuple[str, Path, str]], list[dict[str, str]]]:
+    """(name, path, split) of every source video, plus those skipped for having no split."""
+    if kind == "cvp":
+        assert splits_dir is not None
+        folder = _cvp_split_dir(splits_dir, cfg.cvp_split)
+        split_of = read_cvp_splits(folder, log)
+        listed = [p for p in paths if p.name in split_of]
+        skipped = []
+        for p in paths:
+            if p.name not in split_of:
+                reason = f"not listed in {folder}/{{train,eval,test}}.txt"
+                log(f"{p}: skipped, {reason}")
+                skipped.append({"source": str(p), "reason": reason})
+        names = unique_names(p.name for p in listed)
+        return [(n, p, split_of[p.name]) for n, p in zip(names, listed)], skipped
+    stems = [p.stem if kind == "video-file" else p.resolve().name for p in paths]
+    splits = store.assign_splits(len(paths), store.parse_splits(cfg.splits), cfg.seed)
+    return list(zip(unique_names(stems), paths, splits)), []
+
+
+def _open_source(kind: str, path: Path, cfg: ImportConfig, log: Log) -> tuple[float | None, Frames, np.ndarray | None]:
+    """(fps, frames, CVP centres or None) of one source video."""
+    if kind == "video-file":
+        fps, frames = open_video(path, cfg.every)
+        return fps, frames, None
+    if kind == "frames":
+        return None, read_images(_files(path, IMAGE_EXTS), cfg.every), None
+    images = sorted(path.glob(CVP_GLOB), key=natural_key)
+    return None, read_images(images, cfg.every), load_centres(path, len(images), log)
+
+
+def import_source(src: str | Path, out: str | Path, cfg: ImportConfig, log: Log = print) -> dict:
+    """Import SRC (video file(s), frame folder(s) or the CVP release) into the dataset at OUT.
+
+    Returns {"imported": [names], "skipped": [{"source", "reason"}], "resumed": [names]}.
+    """
+    check_config(cfg)
+    src, out = Path(src), Path(out)
+    kind, paths, splits_dir = detect(src)
+    out.mkdir(parents=True, exist_ok=True)
+    stale = store.clean_partial(out)
+    if stale:
+        log(f"{out / 'videos'}: removed {stale} unfinished video folder(s) of an interrupted run")
+    dataset = {"size": _dataset_size(out, cfg)}
+    _note_changed_config(out, cfg, log)
+    sources, skipped = _sources(kind, paths, splits_dir, cfg, log)
+    summary: dict[str, list] = {"imported": [], "skipped": skipped, "resumed": []}
+    for name, path, split in tqdm(sources, desc="import", unit="video", disable=None):
+        done, finished = finished_outputs(out, name, cfg)
+        summary["resumed"].extend(done)
+        if finished:
+            continue
+        try:
+            fps, frames, centres = _open_source(kind, path, cfg, log)
+            meta = {"split": split, "source": str(path), "fps": fps, "kind": kind, "every": cfg.every}
+            if kind == "cvp":
+                meta["source_name"] = path.name
+            if cfg.clip_length is None:
+                import_whole(out, name, frames, meta, centres, cfg, dataset, log, summary)
+            else:
+                import_clips(out, name, frames, meta, centres, cfg, dataset, log, summary, len(done))
+        except Exception as err:  # one unreadable source must not stop the others
+            _skip(summary, str(path), f"could not be read ({type(err).__name__}: {err})", log)
+    manifest = store.write_manifest(out, source=str(src))
+    opa_config.save(cfg, out / "import.yaml")
+    log(
+        f"{out}: imported {len(summary['imported'])}, resumed {len(summary['resumed'])}, "
+        f"skipped {len(summary['skipped'])}; dataset has {len(manifest['videos'])} videos {manifest['splits']}"
+    )
+    return summary

@@ -1,0 +1,58 @@
+"""``opa inspect``: what a dataset folder holds, at a glance or as JSON."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from opa.data.store import SPLITS, Store
+
+
+def summarize(root: str | Path) -> dict[str, Any]:
+    """Videos and frames per split, frame size, annotations present, objects per video."""
+    st = Store(root)
+    per_split = {}
+    for split in SPLITS:
+        recs = st.videos(split)
+        objects = [r.num_objects for r in recs if r.num_objects is not None]
+        per_split[split] = {
+            "videos": len(recs),
+            "frames": sum(r.num_frames for r in recs),
+            "with_ground_truth": sum(r.has_gt for r in recs),
+            "objects_per_video": (
+                {"min": min(objects), "mean": round(sum(objects) / len(objects), 2), "max": max(objects)}
+                if objects else None
+            ),
+        }
+    labels = st.labels_dir()
+    pseudo = sorted(p.name for p in labels.glob("*.json")) if labels.is_dir() else []
+    frame_sizes = sorted({(r.height, r.width) for r in st.records})
+    return {
+        "root": str(st.root),
+        "source": st.manifest.get("source"),
+        "videos": len(st.records),
+        "frames": sum(r.num_frames for r in st.records),
+        "frame_size": [list(s) for s in frame_sizes],
+        "frames_per_video": sorted({r.num_frames for r in st.records}),
+        "ground_truth": any(r.has_gt for r in st.records),
+        "pseudo_labels": pseudo,
+        "splits": per_split,
+    }
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    sizes = ", ".join(f"{w}x{h}" for h, w in s["frame_size"]) or "-"
+    fpv = s["frames_per_video"]
+    lines = [
+        f"dataset      {s['root']}  (source: {s['source']})",
+        f"videos       {s['videos']}  frames {s['frames']}  frame size {sizes}  "
+        f"frames/video {fpv[0] if len(fpv) == 1 else (f'{fpv[0]}-{fpv[-1]}' if fpv else '-')}",
+        f"annotations  ground truth: {'yes' if s['ground_truth'] else 'no'}; "
+        f"pseudo labels: {', '.join(s['pseudo_labels']) or 'none'}",
+        "",
+        f"{'split':<6} {'videos':>7} {'frames':>8} {'with GT':>8} {'objects/video (min/mean/max)':>30}",
+    ]
+    for split, v in s["splits"].items():
+        o = v["objects_per_video"]
+        objs = f"{o['min']}/{o['mean']}/{o['max']}" if o else "-"
+        lines.append(f"{split:<6} {v['videos']:>7} {v['frames']:>8} {v['with_ground_truth']:>8} {objs:>30}")
+    return "\n".join(lines)

@@ -1,0 +1,21 @@
+"""Shared fixtures: one tiny simulated dataset, made once per test session."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from opa.data.simulate import SimConfig, simulate  # noqa: E402
+
+TINY = dict(videos=5, frames=10, size=64, min_height=2, max_height=4, seed=3, splits="0.6,0.2,0.2")
+
+
+@pytest.fixture(scope="session")
+def tiny_sim(tmp_path_factory) -> Path:
+    """Five falling stacks, 10 frames of 64 px, with ground truth."""
+    out = tmp_path_factory.mktemp("tiny_sim")
+    simulate(SimConfig(**TINY), out, log=lambda msg: None)
+    return out

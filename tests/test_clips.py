@@ -1,0 +1,84 @@
+"""The clip dataset the learning stages read: frame indices, resizing, ground truth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from opa.data.clips import ClipConfig, ClipDataset, clip_indices, collate_clips, resize_frame, valid_starts
+from opa.data.store import Store, decode_mask
+
+
+def test_paper_protocol_frames_are_4_6_8_10():
+    cfg = ClipConfig()
+    assert (cfg.start, cfg.stride, cfg.context, cfg.horizon, cfg.size) == (4, 2, 1, 3, 112)
+    assert clip_indices(cfg.start, cfg) == [4, 6, 8, 10]
+    assert valid_starts(11, cfg) == [4]
+    assert valid_starts(10, cfg) == []  # frame 10 missing
+    all_cfg = ClipConfig(starts="all", stride=1, context=2, horizon=2)
+    assert valid_starts(6, all_cfg) == [0, 1, 2]
+
+
+def test_clip_frames_are_resized_stored_frames(tiny_sim):
+    cfg = ClipConfig(start=1, stride=2, context=1, horizon=3, size=32)
+    ds = ClipDataset(tiny_sim, "train", cfg)
+    assert len(ds) == 3
+    item = ds[0]
+    assert item["frames"].shape == (4, 3, 32, 32) and item["frames"].dtype == torch.float32
+    assert item["indices"].tolist() == [1, 3, 5, 7]
+    st = Store(tiny_sim)
+    expected = resize_frame(st.read_frame(item["video"], 5), 32).astype(np.float32) / 255
+    assert torch.allclose(item["frames"][2].permute(1, 2, 0), torch.from_numpy(expected))
+    assert 0.0 <= item["frames"].min() and item["frames"].max() <= 1.0
+
+
+def test_ground_truth_scaled_to_model_resolution(tiny_sim):
+    cfg = ClipConfig(start=0, stride=3, context=1, horizon=2, size=32)
+    ds = ClipDataset(tiny_sim, "test", cfg)
+    item = ds[0]
+    gt = item["gt"]
+    raw = Store(tiny_sim).ground_truth(item["video"])
+    n = len(raw["objects"])
+    assert gt["boxes"].shape == (3, n, 4) and gt["masks"].shape == (3, n, 32, 32)
+    obj = raw["frames"][3][0]  # clip frame 1 is video frame 3
+    assert torch.allclose(gt["boxes"][1, 0], torch.tensor(obj["box"], dtype=torch.float32) / 2)
+    assert torch.allclose(gt["centers"][1, 0], torch.tensor(obj["center"], dtype=torch.float32) / 2)
+    full = decode_mask(obj["mask"])
+    assert abs(gt["masks"][1, 0].float().mean().item() - full.mean()) < 0.02
+    assert ClipDataset(tiny_sim, "test", cfg, with_gt=False)[0]["gt"] is None
+
+
+def test_too_short_videos_are_listed_not_returned(tiny_sim):
+    ds = ClipDataset(tiny_sim, "train", ClipConfig(start=4, stride=2, horizon=3))  # needs frame 10 of 0..9
+    assert len(ds) == 0 and len(ds.too_short) == 3
+
+
+def test_random_starts_repeat_by_seed_and_epoch(tiny_sim):
+    cfg = ClipConfig(starts="random", stride=1, context=1, horizon=1, size=16)
+    a, b = ClipDataset(tiny_sim, "train", cfg, seed=5), ClipDataset(tiny_sim, "train", cfg, seed=5)
+    starts = [a.start_of(i) for i in range(len(a))]
+    assert starts == [b.start_of(i) for i in range(len(b))]
+    seen = set()
+    for epoch in range(20):
+        a.set_epoch(epoch)
+        seen |= {a.start_of(0)}
+    assert len(seen) > 3 and all(0 <= s <= 8 for s in seen)
+    assert len(ClipDataset(tiny_sim, "train", ClipConfig(starts="all", stride=1, context=1, horizon=1))) == 3 * 9
+
+
+def test_collate_pads_objects_with_valid_mask(tiny_sim):
+    cfg = ClipConfig(start=0, stride=1, context=1, horizon=1, size=16)
+    ds = ClipDataset(tiny_sim, "train", cfg)
+    items = [ds[i] for i in range(len(ds))]
+    counts = [it["gt"]["ids"].shape[0] for it in items]
+    batch = collate_clips(items)
+    assert batch["frames"].shape == (3, 2, 3, 16, 16)
+    assert batch["gt"]["boxes"].shape == (3, 2, max(counts), 4)
+    assert batch["gt"]["valid"].sum(1).tolist() == counts
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=collate_clips)
+    assert sum(b["frames"].shape[0] for b in loader) == 3
+
+
+def test_bad_clip_settings_rejected():
+    with pytest.raises(ValueError):
+        ClipConfig(stride=0)

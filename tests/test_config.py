@@ -1,0 +1,51 @@
+"""Configs: defaults < YAML file < flags < key=value, typed, typos rejected by name."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from opa import config as config_lib
+from opa.config import ConfigError
+from opa.data.importers import ImportConfig
+from opa.data.simulate import SimConfig
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_file_then_overrides(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("videos: 7\nlook: hard\n")
+    cfg = config_lib.load(SimConfig, path, ["videos=9", "seed=3"])
+    assert (cfg.videos, cfg.look, cfg.seed, cfg.size) == (9, "hard", 3, 224)
+
+
+def test_unknown_key_and_wrong_type_are_errors_naming_the_key(tmp_path):
+    with pytest.raises(ConfigError, match="unknown key.*vidoes"):
+        config_lib.load(SimConfig, None, ["vidoes=3"])
+    with pytest.raises(ConfigError, match="videos: expected an integer"):
+        config_lib.load(SimConfig, None, ["videos=many"])
+    with pytest.raises(ConfigError, match="look"):
+        config_lib.load(SimConfig, None, ["look=medium"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("size: [1, 2\n")
+    with pytest.raises(ConfigError, match="bad.yaml"):
+        config_lib.load(SimConfig, bad)
+    with pytest.raises(ConfigError, match="not found"):
+        config_lib.load(SimConfig, tmp_path / "missing.yaml")
+
+
+def test_saved_config_loads_back_equal(tmp_path):
+    cfg = config_lib.load(ImportConfig, None, ["size=112", "every=2"])
+    config_lib.save(cfg, tmp_path / "import.yaml")
+    assert config_lib.load(ImportConfig, tmp_path / "import.yaml") == cfg
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("simulate*.yaml")), ids=lambda p: p.name)
+def test_shipped_simulate_configs_load(path):
+    cfg = config_lib.load(SimConfig, path)
+    assert isinstance(cfg, SimConfig)
+
+
+def test_default_config_file_matches_code_defaults():
+    assert config_lib.load(SimConfig, CONFIGS / "simulate.yaml") == SimConfig()

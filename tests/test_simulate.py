@@ -1,0 +1,208 @@
+"""opa simulate: stacks fall, ground truth matches the pixels, runs repeat and resume."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from opa.cli import main
+from opa.data import simulate as sim
+from opa.data.simulate import COLORS, SimConfig, simulate
+from opa.data.store import Store, decode_mask, mask_box
+
+from conftest import TINY
+
+
+def _quiet(msg: str) -> None:
+    pass
+
+
+def _tree_bytes(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted((root / "videos").rglob("*")) if p.is_file()}
+
+
+def test_stacks_fall(tiny_sim):
+    st = Store(tiny_sim)
+    for rec in st.videos():
+        gt = st.ground_truth(rec.name)
+        first = np.array([o["position"] for o in gt["frames"][0]])
+        last = np.array([o["position"] for o in gt["frames"][-1]])
+        moved = np.linalg.norm(last - first, axis=1)
+        # The top object of a violated stack falls by more than a block's size (>= 0.5).
+        assert moved.max() > 0.5, (rec.name, moved)
+        # And the pixels change where the objects were.
+        f0, f1 = st.read_frame(rec.name, 0), st.read_frame(rec.name, rec.num_frames - 1)
+        assert np.abs(f0.astype(int) - f1.astype(int)).mean() > 1.0
+
+
+def test_stable_stacks_stay_up(tmp_path):
+    cfg = SimConfig(**{**TINY, "videos": 3, "stable_fraction": 1.0})
+    simulate(cfg, tmp_path, log=_quiet)
+    st = Store(tmp_path)
+    for rec in st.videos():
+        assert "vcom=0-vpsf=0" in rec.name
+        gt = st.ground_truth(rec.name)
+        first = np.array([o["position"] for o in gt["frames"][0]])
+        last = np.array([o["position"] for o in gt["frames"][-1]])
+        assert np.linalg.norm(last - first, axis=1).max() < 0.05
+
+
+def _nearest_colour(rgb: np.ndarray) -> str:
+    """The palette colour closest in hue to a shaded mean colour."""
+    rgb = rgb / max(rgb.max(), 1e-6)
+    return min(COLORS, key=lambda c: np.sum((rgb - np.array(COLORS[c])) ** 2))
+
+
+def test_masks_and_boxes_match_object_colours(tiny_sim):
+    st = Store(tiny_sim)
+    checked = 0
+    for rec in st.videos():
+        gt = st.ground_truth(rec.name)
+        colour = {o["id"]: o["color"] for o in gt["objects"]}
+        for t in (0, rec.num_frames - 1):
+            frame = st.read_frame(rec.name, t).astype(float)
+            union = np.zeros(frame.shape[:2], bool)
+            for obj in gt["frames"][t]:
+                mask = decode_mask(obj["mask"])
+                assert mask.shape == frame.shape[:2]
+                assert not (union & mask).any(), "visible masks must not overlap"
+                union |= mask
+                assert obj["visible"] == bool(mask.any())
+                assert obj["box"] == mask_box(mask)
+                if mask.sum() < 15:
+                    continue
+                assert _nearest_colour(frame[mask].mean(0)) == colour[obj["id"]], (rec.name, t, obj["id"])
+                x0, y0, x1, y1 = obj["box"]
+                cx, cy = obj["center"]
+                # The projected 3-D centre lies inside (or right at) the visible box.
+                assert x0 - 3 <= cx <= x1 + 3 and y0 - 3 <= cy <= y1 + 3, (rec.name, t, obj)
+                checked += 1
+            # Saturated object colours appear only inside object masks.
+            hsv_sat = frame.max(-1) - frame.min(-1)
+            assert (hsv_sat[~union] > 150).mean() < 0.01
+    assert checked >= 10
+
+
+def test_same_seed_same_bytes_and_workers_agree(tmp_path):
+    cfg = SimConfig(**{**TINY, "videos": 3})
+    simulate(cfg, tmp_path / "a", log=_quiet)
+    simulate(SimConfig(**{**TINY, "videos": 3, "workers": 2}), tmp_path / "b", log=_quiet)
+    simulate(SimConfig(**{**TINY, "videos": 3, "seed": 4}), tmp_path / "c", log=_quiet)
+    a, b, c = (_tree_bytes(tmp_path / x) for x in "abc")
+    assert a == b
+    assert a != c
+
+
+def test_one_video_regenerates_identically(tmp_path):
+    cfg = SimConfig(**{**TINY, "videos": 3})
+    simulate(cfg, tmp_path, log=_quiet)
+    before = _tree_bytes(tmp_path)
+    victim = sorted((tmp_path / "videos").iterdir())[1]
+    others = {p: p.stat().st_mtime_ns for p in (tmp_path / "videos").glob("*/video.json") if p.parent != victim}
+    shutil.rmtree(victim)
+    result = simulate(cfg, tmp_path, log=_quiet)
+    assert result["rendered"] == 1 and result["skipped"] == 2
+    assert _tree_bytes(tmp_path) == before
+    assert all(p.stat().st_mtime_ns == m for p, m in others.items())
+
+
+def test_interrupted_run_resumes(tmp_path, monkeypatch):
+    cfg = SimConfig(**{**TINY, "videos": 4})
+    real = sim._render_one
+    calls = []
+
+    def flaky(args):
+        calls.append(args[1])
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(args)
+
+    monkeypatch.setattr(sim, "_render_one", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        simulate(cfg, tmp_path, log=_quiet)
+    assert len(Store(tmp_path).videos()) == 2  # the manifest lists what finished
+    (tmp_path / "videos" / ".tmp-half-written").mkdir()  # as a killed process would leave
+    monkeypatch.setattr(sim, "_render_one", real)
+    messages = []
+    result = simulate(cfg, tmp_path, log=messages.append)
+    assert result == {**result, "rendered": 2, "skipped": 2}
+    assert not list((tmp_path / "videos").glob(".tmp-*"))
+    assert any("partial" in m for m in messages)
+    assert len(Store(tmp_path).videos()) == 4
+
+
+def test_resume_with_other_settings_is_refused(tmp_path):
+    simulate(SimConfig(**{**TINY, "videos": 1}), tmp_path, log=_quiet)
+    with pytest.raises(ValueError, match="size: 64 -> 96"):
+        simulate(SimConfig(**{**TINY, "videos": 1, "size": 96}), tmp_path, log=_quiet)
+
+
+def test_shards_together_make_the_whole_dataset(tmp_path, tiny_sim):
+    for i in range(2):
+        simulate(SimConfig(**{**TINY, "shard": f"{i}/2"}), tmp_path, log=_quiet)
+    whole = json.loads((tiny_sim / "manifest.json").read_text())
+    sharded = json.loads((tmp_path / "manifest.json").read_text())
+    assert sharded["videos"] == whole["videos"]
+    assert _tree_bytes(tmp_path) == _tree_bytes(tiny_sim)
+
+
+def test_splits_recorded_in_manifest(tiny_sim):
+    m = json.loads((tiny_sim / "manifest.json").read_text())
+    assert m["splits"] == {"train": 3, "val": 1, "test": 1}
+    assert m["frame_size"] == [64, 64]
+    assert {v["split"] for v in m["videos"]} == {"train", "val", "test"}
+
+
+def test_mixed_shapes_scene_has_supports_and_violation():
+    cfg = SimConfig(shapes="ccs", max_height=6, seed=1)
+    shapes, kinds = set(), set()
+    for i in range(30):
+        scene = sim.sample_scene(cfg, i)
+        shapes |= {o.shape for o in scene.objects}
+        kinds.add(scene.violation)
+        for k, o in enumerate(scene.objects[:-1], start=1):
+            # Only a violated non-flat-support level may hold a sphere or lying cylinder.
+            if not o.flat_top:
+                assert scene.violation == "vpsf" and scene.level == k
+    assert shapes == {"cuboid", "cylinder", "lying_cylinder", "sphere"}
+    assert kinds == {"vcom", "vpsf"}
+
+
+def test_vcom_violation_puts_centre_of_mass_outside_support():
+    cfg = SimConfig(seed=2)
+    for i in range(10):
+        scene = sim.sample_scene(cfg, i)
+        k = scene.level
+        support, above = scene.objects[k - 1], scene.objects[k:]
+        m = np.array([o.volume for o in above])
+        com = (m[:, None] * np.array([o.pos[:2] for o in above])).sum(0) / m.sum()
+        c, s = np.cos(-support.yaw), np.sin(-support.yaw)
+        d = com - np.array(support.pos[:2])
+        local = np.array([c * d[0] - s * d[1], s * d[0] + c * d[1]])
+        excess = np.abs(local) - np.array(support.dims[:2]) / 2
+        assert np.isclose(excess.max(), sim.VCOM_MARGIN, atol=1e-6)
+
+
+def test_cli_writes_resolved_config_and_inspect_reports(tmp_path, capsys):
+    out = tmp_path / "ss"
+    assert main(["simulate", str(out), "--videos", "2", "--frames", "6", "--size", "48", "look=hard", "seed=9"]) == 0
+    saved = (out / "simulate.yaml").read_text()
+    assert "look: hard" in saved and "seed: 9" in saved and "size: 48" in saved
+    capsys.readouterr()
+    assert main(["inspect", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["videos"] == 2 and info["frame_size"] == [[48, 48]] and info["ground_truth"] is True
+    with pytest.raises(SystemExit):
+        main(["simulate", str(out), "--videos", "2", "--bogus-key"])
+
+
+def test_cli_rejects_bad_settings_in_one_line(tmp_path, capsys):
+    assert main(["simulate", str(tmp_path), "min_height=5", "max_height=3"]) == 2
+    err = capsys.readouterr().err
+    assert "min_height" in err and "Traceback" not in err
+    assert main(["simulate", str(tmp_path), "colour=red"]) == 2
+    assert "unknown key" in capsys.readouterr().err

@@ -53,10 +53,12 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from opa.data.inspect import format_summary, summarize
+    from opa.data.inspect import format_summary, render_videos, summarize
 
     summary = summarize(args.data)
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    if args.viz:
+        render_videos(args.data, args.viz, args.viz_out, log=lambda m: print(m, file=sys.stderr))
     return 0
 
 
@@ -89,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Videos and frames per split, frame size, annotations, objects per video.")
     p.add_argument("data", type=Path, metavar="DATA", help="dataset folder")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--viz", type=int, default=0, metavar="N",
+                   help="draw N videos as GIFs and contact sheets with ground-truth masks (DATA/viz/index.html)")
+    p.add_argument("--viz-out", type=Path, default=None, metavar="DIR", help="where --viz writes (default DATA/viz)")
     p.set_defaults(func=cmd_inspect)
     return parser
 

@@ -200,6 +200,19 @@ def test_cli_writes_resolved_config_and_inspect_reports(tmp_path, capsys):
         main(["simulate", str(out), "--videos", "2", "--bogus-key"])
 
 
+def test_inspect_viz_draws_gifs_with_masks(tiny_sim, tmp_path):
+    from PIL import Image
+
+    assert main(["inspect", str(tiny_sim), "--viz", "2", "--viz-out", str(tmp_path)]) == 0
+    page = (tmp_path / "index.html").read_text()
+    gifs = sorted(tmp_path.glob("*.gif"))
+    assert len(gifs) == 2 and all(g.name in page for g in gifs)
+    with Image.open(gifs[0]) as im:
+        assert im.n_frames == TINY["frames"]
+        # Frame beside its overlay: twice as wide as tall.
+        assert im.size[0] > 1.9 * im.size[1]
+
+
 def test_cli_rejects_bad_settings_in_one_line(tmp_path, capsys):
     assert main(["simulate", str(tmp_path), "min_height=5", "max_height=3"]) == 2
     err = capsys.readouterr().err

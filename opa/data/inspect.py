@@ -4,7 +4,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from opa.data.store import SPLITS, Store
+from tqdm import tqdm
+
+from opa.data.store import SPLITS, Store, decode_mask
+from opa.io import write_image
+from opa.viz import grid, overlay, write_gif, write_index
 
 
 def summarize(root: str | Path) -> dict[str, Any]:
@@ -56,3 +60,37 @@ def format_summary(s: dict[str, Any]) -> str:
         objs = f"{o['min']}/{o['mean']}/{o['max']}" if o else "-"
         lines.append(f"{split:<6} {v['videos']:>7} {v['frames']:>8} {v['with_ground_truth']:>8} {objs:>30}")
     return "\n".join(lines)
+
+
+def render_videos(root: str | Path, count: int, out: str | Path | None = None, log=print) -> Path:
+    """Look at the data: for ``count`` videos, a GIF and a contact sheet with ground-truth masks.
+
+    Each GIF frame shows the frame beside the same frame with its ground-truth
+    masks tinted and boxes drawn (frame only where there is no ground truth).
+    Writes ``index.html`` listing them; returns the folder.
+    """
+    st = Store(root)
+    out = Path(out) if out is not None else st.root / "viz"
+    recs = st.videos()[:count]
+    items = []
+    for rec in tqdm(recs, desc="viz", unit="video", disable=None):
+        gt = st.ground_truth(rec.name)
+        scale = max(1, 224 // max(rec.height, rec.width))
+        panels = []
+        for t in range(rec.num_frames):
+            frame = st.read_frame(rec.name, t)
+            big = overlay(frame, scale=scale)
+            if gt is None:
+                panels.append(big)
+                continue
+            objs = gt["frames"][t]
+            masks = [decode_mask(o["mask"]) if o.get("mask") else None for o in objs]
+            panels.append(grid([[big, overlay(frame, masks, [o["box"] for o in objs], scale=scale)]]))
+        fps = st.meta(rec.name).get("fps") or 8.0
+        write_gif(out / f"{rec.name}.gif", panels, fps=fps)
+        step = max(1, rec.num_frames // 8)
+        write_image(out / f"{rec.name}.png", grid([[p] for p in panels[::step]]))
+        items.append((f"{rec.name} ({rec.split}, {rec.num_frames} frames)", f"{rec.name}.gif"))
+    write_index(out / "index.html", f"opa inspect: {st.root}", items)
+    log(f"{out}: {len(items)} video(s) drawn; open {out / 'index.html'}")
+    return out

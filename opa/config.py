@@ -122,8 +122,8 @@ def add_flags(parser: argparse.ArgumentParser, cls: type, skip: Iterable[str] = 
     """
     group = parser.add_argument_group(f"settings ({cls.__name__}; also as key=value)")
     for f, tp in _field_types(cls).items():
-        if f in skip:
-            continue
+        if f in skip or _is_dataclass_type(tp):
+            continue  # nested sections are set as section.key=value
         flag = "--" + f.replace("_", "-")
         meta = next(x for x in dataclasses.fields(cls) if x.name == f)
         help_ = f"{meta.metadata.get('help', '')} (default: {meta.default})".strip().replace("%", "%%")

@@ -1,0 +1,121 @@
+"""COCO box and mask AP of the segmenter against the simulator's ground truth.
+
+The paper's claim is that a Mask R-CNN trained on pseudo labels of *moving*
+objects also finds the *static* ones. So AP is reported over all objects, and
+over static and moving objects separately (the other group's objects are
+marked crowd, which COCO evaluation ignores: a detection of them is neither
+a hit nor a false positive).
+"""
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torchvision.models.detection.roi_heads import paste_masks_in_image
+
+from opa.data.coco import load_image, quiet_coco
+from opa.data.store import encode_mask
+
+Detector = Callable[[torch.Tensor], list]  # images (B,3,S,S) -> per image: boxes, scores, masks (N,28,28)
+
+
+def detections_to_coco(dets, image_ids: list[int], size: int, height: int, width: int) -> list[dict[str, Any]]:
+    """Detections at model resolution as COCO results on the stored frames (boxes scaled, masks pasted)."""
+    out = []
+    sx, sy = width / size, height / size
+    for det, image_id in zip(dets, image_ids):
+        boxes = det.boxes.detach().float().cpu()
+        if boxes.numel() == 0:
+            continue
+        scale = torch.tensor([sx, sy, sx, sy])
+        full = boxes * scale
+        masks = paste_masks_in_image(det.masks.detach().float().cpu()[:, None], full, (height, width), padding=1)
+        for box, score, m in zip(full.tolist(), det.scores.detach().cpu().tolist(), masks[:, 0].numpy()):
+            x0, y0, x1, y1 = box
+            out.append({
+                "image_id": int(image_id), "category_id": 1, "score": float(score),
+                "bbox": [x0, y0, x1 - x0, y1 - y0], "segmentation": encode_mask(m >= 0.5),
+            })
+    return out
+
+
+def _coco_stats(gt: dict[str, Any], results: list[dict[str, Any]], kind: str) -> dict[str, float]:
+    from pycocotools.cocoeval import COCOeval
+
+    if not gt["annotations"] or not any(a["iscrowd"] == 0 for a in gt["annotations"]):
+        return {"AP": float("nan"), "AP50": float("nan"), "AP75": float("nan"), "AR100": float("nan")}
+    coco_gt = quiet_coco(gt)
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco_dt = coco_gt.loadRes(copy.deepcopy(results)) if results else None
+        if coco_dt is None:
+            return {"AP": 0.0, "AP50": 0.0, "AP75": 0.0, "AR100": 0.0}
+        ev = COCOeval(coco_gt, coco_dt, kind)
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    s = ev.stats
+    return {"AP": float(s[0]), "AP50": float(s[1]), "AP75": float(s[2]), "AR100": float(s[8])}
+
+
+def _subset(gt: dict[str, Any], keep: Callable[[dict[str, Any]], bool]) -> dict[str, Any]:
+    anns = [dict(a, iscrowd=0 if keep(a) else 1) for a in gt["annotations"]]
+    return dict(gt, annotations=anns)
+
+
+def coco_ap(gt: dict[str, Any], results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Box and mask AP/AP50 over all, static and moving ground-truth objects."""
+    groups = {
+        "all": lambda a: True,
+        "static": lambda a: not a.get("moving", False),
+        "moving": lambda a: a.get("moving", False),
+    }
+    out: dict[str, Any] = {}
+    for name, keep in groups.items():
+        sub = _subset(gt, keep)
+        out[name] = {
+            "objects": sum(a["iscrowd"] == 0 for a in sub["annotations"]),
+            "box": _coco_stats(sub, results, "bbox"),
+            "mask": _coco_stats(sub, results, "segm"),
+        }
+    out["images"] = len(gt["images"])
+    return out
+
+
+@torch.no_grad()
+def evaluate_detector(detect: Detector, root: str | Path, gt: dict[str, Any], size: int,
+                      batch_size: int = 8, progress: bool = True) -> dict[str, Any]:
+    """Run ``detect`` on the ground-truth images at model resolution and score it with COCO AP."""
+    from tqdm import tqdm
+
+    results = []
+    starts = range(0, len(gt["images"]), batch_size)
+    for s in tqdm(starts, desc="evaluate", unit="batch", disable=None if progress else True):
+        chunk = gt["images"][s:s + batch_size]
+        images = torch.stack([load_image(root, im["file_name"], size) for im in chunk])
+        dets = detect(images)
+        # One frame size per dataset: the stored size of the first image.
+        results += detections_to_coco(dets, [im["id"] for im in chunk], size, chunk[0]["height"], chunk[0]["width"])
+    return {**coco_ap(gt, results), "detections": len(results)}
+
+
+def format_ap(report: dict[str, Any], title: str = "") -> str:
+    lines = [title] if title else []
+    lines.append(f"{'objects':<8} {'count':>6} {'box AP':>7} {'box AP50':>9} {'mask AP':>8} {'mask AP50':>10}")
+    for name in ("all", "static", "moving"):
+        r = report[name]
+        lines.append(
+            f"{name:<8} {r['objects']:>6} {r['box']['AP']:>7.3f} {r['box']['AP50']:>9.3f} "
+            f"{r['mask']['AP']:>8.3f} {r['mask']['AP50']:>10.3f}"
+        )
+    return "\n".join(lines)
+
+
+def mean_ap(report: dict[str, Any]) -> float:
+    """The single number a checkpoint is chosen by: mask AP50 over all objects."""
+    v = report["all"]["mask"]["AP50"]
+    return float(v) if np.isfinite(v) else 0.0

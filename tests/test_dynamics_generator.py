@@ -1,0 +1,90 @@
+"""Dynamics D and generator G on hand-made inputs with known answers."""
+from __future__ import annotations
+
+import torch
+
+from opa.dynamics import Dynamics, DynamicsConfig, cxcywh_to_xyxy, xyxy_to_cxcywh
+from opa.generator import Generator, GeneratorConfig, paste
+
+torch.manual_seed(0)
+
+
+def test_box_conversions_round_trip():
+    xyxy = torch.tensor([[10.0, 20.0, 30.0, 60.0]])
+    c = xyxy_to_cxcywh(xyxy, 100)
+    assert torch.allclose(c, torch.tensor([[0.2, 0.4, 0.2, 0.4]]))
+    assert torch.allclose(cxcywh_to_xyxy(c, 100), xyxy)
+
+
+def test_paste_puts_patch_where_the_box_says_and_has_box_gradient():
+    patch = torch.ones(1, 1, 14, 14)
+    box = torch.tensor([[0.25, 0.5, 0.25, 0.5]], requires_grad=True)  # x 8..24, y 16..48 at 64 px
+    out = paste(patch, box, (64, 64))[0, 0]
+    assert out[20:44, 10:22].min() > 0.99  # inside
+    assert out[:, 30:].max() == 0 and out[:10].max() == 0 and out[54:].max() == 0  # outside
+    assert abs(out.sum().item() - 16 * 32) < 20  # area of the box in pixels
+    # The pasted mass's centre follows the box centre: moving the box right moves it.
+    weight = torch.arange(64.0)[None, :]
+    (out * weight).sum().backward()
+    assert box.grad[0, 0] > 0 and box.grad.abs().sum() > 0
+
+
+def _state(b=2, n=3, c=8, p=14):
+    boxes = torch.tensor([[0.3, 0.4, 0.2, 0.2], [0.6, 0.5, 0.3, 0.2], [0.5, 0.8, 0.1, 0.1]]).expand(b, n, 4).clone()
+    return boxes, torch.randn(b, n, c, p, p), torch.rand(b, n, p, p) * 0.9 + 0.05
+
+
+def test_dynamics_with_zero_update_returns_input_state():
+    cfg = DynamicsConfig(feature_channels=8)
+    dyn = Dynamics(cfg)
+    boxes, feats, masks = _state()
+    nb, nf, nm = dyn(boxes, feats, masks)  # final layers start at zero
+    assert torch.allclose(nb, boxes) and torch.allclose(nf, feats) and torch.allclose(nm, masks, atol=1e-5)
+
+
+def test_dynamics_moves_only_centres_unless_resize_and_keeps_padding():
+    boxes, feats, masks = _state()
+    for resize in (False, True):
+        dyn = Dynamics(DynamicsConfig(feature_channels=8, resize=resize, interaction="mean"))
+        for p in dyn.parameters():
+            torch.nn.init.normal_(p, std=0.05)
+        valid = torch.tensor([[True, True, False], [True, False, False]])
+        nb, nf, nm = dyn(boxes, feats, masks, valid)
+        assert not torch.allclose(nb[valid][:, :2], boxes[valid][:, :2])
+        assert torch.allclose(nb[valid][:, 2:], boxes[valid][:, 2:]) != resize
+        assert torch.equal(nb[~valid], boxes[~valid]) and torch.equal(nf[~valid], feats[~valid])
+        assert nm.min() >= 0 and nm.max() <= 1
+
+
+def _generate(n_valid=2, refine=True):
+    g = Generator(GeneratorConfig(feature_channels=8, refine=refine))
+    boxes, feats, masks = _state(b=1, c=8)
+    valid = torch.tensor([[True] * n_valid + [False] * (3 - n_valid)])
+    image = torch.rand(1, 3, 32, 32)
+    moved = boxes.clone()
+    moved[..., 0] += 0.1
+    return g, g(image, boxes, torch.ones_like(masks), moved, feats, torch.ones_like(masks), valid), image
+
+
+def test_masks_partition_the_image():
+    _, out, _ = _generate()
+    total = out["M_back"] + out["M_synth"] + out["M_dyn_weighted"].sum(1)
+    assert torch.allclose(total, torch.ones_like(total), atol=1e-5)
+    assert out["M_back"].min() >= 0 and out["M_synth"].min() >= 0
+    # Background is copied where no object was or will be, and only there.
+    far = out["M_seg"].sum(1) + out["M_dyn"].sum(1) == 0
+    assert torch.allclose(out["M_back"][far], torch.ones_like(out["M_back"][far]))
+
+
+def test_background_pixels_come_from_the_input_frame_and_parts_sum():
+    g, out, image = _generate(refine=False)
+    assert torch.allclose(out["I_un"], out["I_back"] + out["I_obj"] + out["I_synth"])
+    assert torch.equal(out["I_hat"], out["I_un"])  # no refiner
+    far = (out["M_back"] == 1).expand_as(image)
+    assert torch.allclose(out["I_hat"][far], image[far])
+
+
+def test_refiner_starts_as_identity_and_invalid_entities_draw_nothing():
+    _, out, _ = _generate(n_valid=0)
+    assert torch.allclose(out["I_hat"], out["I_un"].clamp(0, 1))
+    assert out["M_dyn"].abs().sum() == 0 and out["I_obj"].abs().sum() == 0

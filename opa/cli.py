@@ -62,6 +62,43 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_pseudo_label(args: argparse.Namespace) -> int:
+    from opa.pseudo_labels import PseudoLabelConfig, format_quality, label_dataset
+
+    if args.flow is not None:
+        args.overrides = [*args.overrides, f"flow.backend={args.flow}"]
+    cfg = _resolve(PseudoLabelConfig, args)
+    result = label_dataset(args.data, cfg, viz=args.viz)
+    quality = {k: v for k, v in result["quality"].items() if v is not None}
+    if quality:
+        print(format_quality(quality))
+    print(f"{args.data / 'labels'}: pseudo labels of {result['pairs']} frame pair(s) in {result['seconds']:.0f} s "
+          f"({result['flow_seconds']:.0f} s of optical flow)")
+    return 0
+
+
+def cmd_pretrain_seg(args: argparse.Namespace) -> int:
+    from opa.training.pretrain_seg import PretrainSegConfig, pretrain_segmenter
+
+    cfg = _resolve(PretrainSegConfig, args)
+    report = pretrain_segmenter(args.data, args.out, cfg)
+    ap = report.get("mask_AP50")
+    print(f"{args.out}: segmenter.pt written" + (f"; mask AP50 (all objects) {ap:.3f}" if ap is not None else ""))
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from opa.training.train import TrainConfig, train
+
+    cfg = _resolve(TrainConfig, args)
+    result = train(args.data, args.out, cfg, segmenter=args.segmenter, resume=args.resume)
+    m = result["metrics"]
+    if "val/mse" in m:
+        print(f"{args.out}: val MSE {m['val/mse']:.5f} (copy-last {m.get('val/mse_copy_last', float('nan')):.5f})")
+    print(f"{args.out}: checkpoints in {Path(result['out']) / 'checkpoints'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from opa.data.importers import ImportConfig
     from opa.data.simulate import SimConfig
@@ -86,6 +123,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", type=Path, metavar="OUT", help="dataset folder to write")
     _add_config_args(p, ImportConfig)
     p.set_defaults(func=cmd_import)
+
+    from opa.pseudo_labels import PseudoLabelConfig
+    from opa.training.pretrain_seg import PretrainSegConfig
+    from opa.training.train import TrainConfig
+
+    p = sub.add_parser("pseudo-label", help="pseudo ground-truth masks from optical flow (COCO files)",
+                       description="Optical flow between consecutive frames, pixels moving more than 1% of the "
+                                   "image size, connected components, convex hulls: COCO instance files in "
+                                   "DATA/labels/. Scores them against ground truth where it exists. Resumable.")
+    p.add_argument("data", type=Path, metavar="DATA", help="dataset folder")
+    p.add_argument("--viz", type=int, default=0, metavar="N", help="write N figures like the paper's Fig. 4")
+    p.add_argument("--flow", choices=["dis", "farneback", "raft"], default=None,
+                   help="optical flow backend (same as flow.backend=...; default dis)")
+    _add_config_args(p, PseudoLabelConfig)
+    p.set_defaults(func=cmd_pseudo_label)
+
+    p = sub.add_parser("pretrain-seg", help="train the Mask R-CNN segmenter on the pseudo labels",
+                       description="Train the instance segmenter on DATA's pseudo labels (Lightning; resumes from "
+                                   "OUT/checkpoints/last.ckpt), then score it with COCO AP against ground truth.")
+    p.add_argument("data", type=Path, metavar="DATA", help="dataset folder with labels/pseudo_*.json")
+    p.add_argument("--out", type=Path, default=Path("runs/pretrain-seg"), help="run folder (default runs/pretrain-seg)")
+    _add_config_args(p, PretrainSegConfig)
+    p.set_defaults(func=cmd_pretrain_seg)
+
+    p = sub.add_parser("train", help="train OPA: segmenter, dynamics and generator jointly",
+                       description="Joint training (L = L_pred + c1 L_con + c2 L_seg) with Lightning: best/last "
+                                   "checkpoints, --resume, TensorBoard and CSV logs, validation each epoch.")
+    p.add_argument("data", type=Path, metavar="DATA", help="dataset folder with labels/pseudo_*.json")
+    p.add_argument("--out", type=Path, default=Path("runs/opa"), help="run folder (default runs/opa)")
+    p.add_argument("--segmenter", type=Path, default=None,
+                   help="segmenter.pt from opa pretrain-seg (default: pre-train one first into OUT/pretrain-seg)")
+    p.add_argument("--resume", action="store_true", help="continue the run in OUT from its last checkpoint")
+    _add_config_args(p, TrainConfig)
+    p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("inspect", help="summarise a dataset folder",
                        description="Videos and frames per split, frame size, annotations, objects per video.")

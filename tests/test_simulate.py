@@ -219,3 +219,16 @@ def test_cli_rejects_bad_settings_in_one_line(tmp_path, capsys):
     assert "min_height" in err and "Traceback" not in err
     assert main(["simulate", str(tmp_path), "colour=red"]) == 2
     assert "unknown key" in capsys.readouterr().err
+
+
+def test_rendering_then_loading_the_detector_in_one_process(tmp_path):
+    # Mesa's EGL followed by a first import of triton (via torchvision.ops) used to segfault.
+    import subprocess
+    import sys
+
+    code = ("from opa.data.simulate import SimConfig, simulate_video\n"
+            "simulate_video(SimConfig(frames=2, size=32), 0)\n"
+            "import torchvision.ops, torchvision.models.detection\n"
+            "print('alive')\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0 and "alive" in run.stdout, run.stderr[-2000:]

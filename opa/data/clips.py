@@ -17,6 +17,7 @@ from torch.utils.data import Dataset
 
 from opa.config import option
 from opa.data import store
+from opa.data.coco import CocoInstances, empty_target
 
 
 @dataclass
@@ -97,6 +98,9 @@ def _gt_tensors(gt: dict[str, Any], indices: list[int], height: int, width: int,
 class ClipDataset(Dataset):
     """Clips of one split: ``frames`` (T, 3, S, S) float in [0, 1], ``indices``, ``video``, ``gt``.
 
+    With ``labels`` (a pseudo-label COCO file) each item also has ``targets``:
+    per clip frame, the instance target (boxes, masks) at model resolution.
+
     ``gt`` (when the video has ground truth and ``with_gt``) holds per clip frame
     and object: ``boxes`` (x0, y0, x1, y1 at model resolution), ``centers``,
     ``visible``, ``ids`` and, where the source has them, ``masks``. It is for
@@ -104,10 +108,13 @@ class ClipDataset(Dataset):
     """
 
     def __init__(self, root: str | Path, split: str, cfg: ClipConfig | None = None, with_gt: bool = True,
-                 seed: int = 0):
+                 seed: int = 0, labels: str | Path | None = None):
         self.cfg = cfg or ClipConfig()
         self.store = store.Store(root)
         self.with_gt = with_gt
+        # Pseudo labels (a COCO file) give each clip frame its instance target, for L_seg.
+        self.labels = CocoInstances(root, labels, self.cfg.size) if labels is not None else None
+        self._label_index = self.labels.index() if self.labels is not None else {}
         self.seed = seed
         self.epoch = 0
         self.items: list[tuple[store.VideoRecord, list[int]]] = []
@@ -146,6 +153,12 @@ class ClipDataset(Dataset):
             "video": rec.name,
             "gt": None,
         }
+        if self.labels is not None:
+            item["targets"] = [
+                self.labels.target(self._label_index[(rec.name, fi)]) if (rec.name, fi) in self._label_index
+                else empty_target(self.cfg.size)
+                for fi in indices
+            ]
         if self.with_gt and rec.has_gt:
             gt = self.store.ground_truth(rec.name)
             item["gt"] = _gt_tensors(gt, indices, rec.height, rec.width, self.cfg.size)
@@ -160,6 +173,9 @@ def collate_clips(items: list[dict[str, Any]]) -> dict[str, Any]:
         "video": [it["video"] for it in items],
         "gt": None,
     }
+    if all("targets" in it for it in items):
+        # targets[t][b]: frame t of clip b, the per-image list torchvision's detector takes.
+        batch["targets"] = [list(per_t) for per_t in zip(*(it["targets"] for it in items))]
     gts = [it["gt"] for it in items]
     if all(g is not None for g in gts):
         n = max(g["ids"].shape[0] for g in gts)

@@ -88,6 +88,14 @@ class CocoInstances(Dataset):
         return load_image(self.root, self.images[i]["file_name"], self.size)
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return self.image(i), self.target(i)
+
+    def index(self) -> dict[tuple[str, int], int]:
+        """(video, frame) -> sample index, for the images that name them."""
+        return {(im["video"], im["frame"]): i for i, im in enumerate(self.images) if "video" in im}
+
+    def target(self, i: int) -> dict[str, torch.Tensor]:
+        """Instance target of sample ``i`` at model resolution."""
         im = self.images[i]
         sx, sy = self.size / im["width"], self.size / im["height"]
         boxes, masks = [], []
@@ -104,7 +112,13 @@ class CocoInstances(Dataset):
             else torch.zeros((0, self.size, self.size), dtype=torch.uint8),
             "image_id": torch.tensor(im["id"]),
         }
-        return self.image(i), target
+        return target
+
+
+def empty_target(size: int) -> dict[str, torch.Tensor]:
+    """The target of a frame without pseudo labels (e.g. a video's last frame: no flow to a successor)."""
+    return {"boxes": torch.zeros((0, 4)), "masks": torch.zeros((0, size, size), dtype=torch.uint8),
+            "image_id": torch.tensor(-1)}
 
 
 def collate_instances(batch):

@@ -23,6 +23,15 @@ from typing import Any, Literal
 # MuJoCo picks its GL backend at import; headless machines need EGL.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+try:
+    # Once Mesa's EGL has rendered, a first import of triton (pulled in by
+    # torchvision.ops, hence Mask R-CNN) segfaults the process, seemingly over
+    # their two LLVMs. Loading triton first avoids it, so that simulating and
+    # then training in one process works.
+    import triton  # noqa: F401
+except ImportError:  # CPU-only torch builds come without it
+    pass
+
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
@@ -43,6 +52,7 @@ COLORS: dict[str, tuple[float, float, float]] = {
 SIZE_RANGE = (0.5, 1.0)  # ShapeStacks: cuboid sides, cylinder diameter/height, sphere diameter
 VCOM_MARGIN = 0.05  # how far outside the top face a violated centre of mass lies
 GAP = 1e-3  # vertical clearance between stacked objects, so nothing starts interpenetrating
+FRAMING = 1.0  # camera distance per unit of stack height and tan(fovy/2): the stack spans half the image
 
 
 @dataclass
@@ -268,8 +278,12 @@ def sample_scene(cfg: SimConfig, index: int) -> Scene:
         "fovy": cfg.fovy,
         "elevation": cfg.elevation + (float(rng.uniform(-3, 3)) if jitter else 0.0),
         "azimuth": float(rng.uniform(-5, 5)) if jitter else 0.0,
-        # Distance at which the stack's height spans the middle third of the image.
-        "distance": 1.5 * height / math.tan(math.radians(cfg.fovy) / 2) * (float(rng.uniform(0.95, 1.05)) if jitter else 1.0),
+        # Distance at which the stack's height spans the middle half of the image
+        # (short stacks framed as if 2 units tall, so one block is at most about a
+        # third of the image wide): blocks come out near the size of CVP's boxes
+        # (+-35 px at 224) and falling blocks mostly stay in view.
+        "distance": FRAMING * max(height, 2.0) / math.tan(math.radians(cfg.fovy) / 2)
+        * (float(rng.uniform(0.95, 1.05)) if jitter else 1.0),
         "lookat_x": float(np.mean([o.pos[0] for o in objs])) + (float(rng.uniform(-0.05, 0.05)) * height if jitter else 0.0),
         "lookat_y": float(np.mean([o.pos[1] for o in objs])),
         "lookat_z": height / 2 + (float(rng.uniform(-0.05, 0.05)) * height if jitter else 0.0),

@@ -182,7 +182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError, FloatingPointError) as err:
         # Bad input is the user's to fix: one clear line, no traceback.
         print(f"opa {args.command}: error: {err}", file=sys.stderr)
         return 2

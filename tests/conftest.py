@@ -19,3 +19,12 @@ def tiny_sim(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny_sim")
     simulate(SimConfig(**TINY), out, log=lambda msg: None)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_labels(tiny_sim) -> Path:
+    """The tiny dataset with its pseudo labels (labels/pseudo_<split>.json)."""
+    from opa.pseudo_labels import PseudoLabelConfig, label_dataset
+
+    label_dataset(tiny_sim, PseudoLabelConfig(size=64), log=lambda msg: None)
+    return tiny_sim

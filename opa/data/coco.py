@@ -59,7 +59,7 @@ class CocoInstances(Dataset):
     """
 
     def __init__(self, root: str | Path, coco_file: str | Path, size: int,
-                 videos: Sequence[str] | None = None):
+                 videos: Sequence[str] | None = None, skip_empty: bool = False):
         self.root = Path(root)
         self.path = Path(coco_file)
         if not self.path.is_file():
@@ -80,6 +80,8 @@ class CocoInstances(Dataset):
             if a["image_id"] in by_image and not a.get("iscrowd", 0):
                 by_image[a["image_id"]].append(a)
         self.anns = by_image
+        if skip_empty:
+            self.images = [im for im in self.images if self.anns[im["id"]]]
 
     def __len__(self) -> int:
         return len(self.images)

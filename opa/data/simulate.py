@@ -280,8 +280,8 @@ def sample_scene(cfg: SimConfig, index: int) -> Scene:
         "azimuth": float(rng.uniform(-5, 5)) if jitter else 0.0,
         # Distance at which the stack's height spans the middle half of the image
         # (short stacks framed as if 2 units tall, so one block is at most about a
-        # third of the image wide): blocks come out near the size of CVP's boxes
-        # (+-35 px at 224) and falling blocks mostly stay in view.
+        # third of the image wide). A middle third made blocks of tall stacks ~9 px
+        # at 112, too small for flow and detection; falling blocks mostly stay in view.
         "distance": FRAMING * max(height, 2.0) / math.tan(math.radians(cfg.fovy) / 2)
         * (float(rng.uniform(0.95, 1.05)) if jitter else 1.0),
         "lookat_x": float(np.mean([o.pos[0] for o in objs])) + (float(rng.uniform(-0.05, 0.05)) * height if jitter else 0.0),

@@ -1,0 +1,24 @@
+# OPA on a 2-core CPU in about 15 minutes of joint training (plus the segmenter's
+# pre-training when no --segmenter is given). 112 px, ResNet-18-FPN from random init.
+model:
+  segmenter: {backbone: resnet18, init: none, image_size: 112}
+  dynamics: {latent: 64, hidden: 64, layers: 4}
+  generator: {hourglass_features: 32, hourglass_depth: 2}
+  entities: 6
+  association: nearest
+  loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 1.0, con_patch: 0.01, seg_frames: first}
+clips: {size: 112, starts: random, stride: 2, context: 1, horizon: 3}
+val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
+optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99}
+pretrain:
+  segmenter: {backbone: resnet18, init: none, image_size: 112}
+  steps: 450
+  batch_size: 4
+  optimizer: adam
+  lr: 0.0003
+  warmup_steps: 50
+  val_every: 150
+  viz: 6
+max_epochs: 200
+max_minutes: 15
+batch_size: 4

@@ -1,0 +1,224 @@
+"""``opa pretrain-seg``: train the instance segmenter on the pseudo labels.
+
+The paper pre-trains Mask R-CNN on the pseudo ground truth of a small set of
+training sequences before joint training (section "Instance Segmentation";
+L_seg = L_cls + L_box + L_mask + L_obj + L_reg). Lightning runs the loop:
+checkpoints, resume, progress bar, CSV logs. Afterwards the segmenter is
+scored against the simulator's ground truth with COCO AP over all objects,
+static ones included, before and after training.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from opa import config as config_lib
+from opa.config import option
+from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco, load_image
+from opa.data.store import Store
+from opa.evaluation.segmentation import evaluate_detector, format_ap, mean_ap
+from opa.io import atomic_write_json, read_image, read_json, write_image
+from opa.segmenter import Segmenter, SegmenterConfig, build_segmenter
+from opa.viz import grid, overlay, write_index
+
+
+@dataclass
+class PretrainSegConfig:
+    segmenter: SegmenterConfig = field(default_factory=SegmenterConfig)
+    steps: int = option(1500, "optimisation steps (the authors: 3000 at batch 2)")
+    batch_size: int = option(4, "images per step")
+    optimizer: Literal["sgd", "adam"] = option("adam", "adam (AdamW), or sgd with momentum 0.9 (Detectron2's)")
+    lr: float = option(3e-4, "peak learning rate (the authors: SGD 2.5e-4 from COCO weights)")
+    grad_clip: float = option(10.0, "gradient norm clip (a random-init Mask R-CNN's first steps are violent); 0: off")
+    skip_empty: bool = option(True, "train only on frames with a pseudo mask (Detectron2's default, as the authors')")
+    weight_decay: float = option(1e-4, "weight decay")
+    warmup_steps: int = option(100, "linear warm-up, then cosine decay to 0")
+    train_videos: int | None = option(None, "pre-train on the first N training videos only (the paper: a small set)")
+    val_every: int = option(250, "steps between validations (pseudo-label loss on val) and checkpoints")
+    eval_split: str = option("test", "split scored against ground truth after training")
+    eval_every: int = option(2, "score every k-th frame of the eval split")
+    viz: int = option(6, "test frames drawn before/after training (the paper's Fig. 5)")
+    seed: int = option(0, "seeds weights init, data order")
+    num_workers: int = option(0, "data-loading processes")
+    accelerator: str = option("auto", "cpu, gpu or auto")
+    devices: int = option(1, "devices for training")
+    precision: str = option("32-true", "Lightning precision (e.g. 16-mixed on a GPU)")
+
+
+class SegmenterModule(L.LightningModule):
+    """L_seg on pseudo-labelled frames; validation is the same loss on the val split."""
+
+    def __init__(self, cfg: PretrainSegConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.save_hyperparameters({"config": config_lib.to_dict(cfg)})
+        self.segmenter: Segmenter = build_segmenter(cfg.segmenter)
+
+    def training_step(self, batch, batch_idx):
+        images, targets = batch
+        losses = self.segmenter.losses(images, targets)
+        for k, v in losses.items():
+            self.log(f"train/{k}", v, prog_bar=k == "L_seg", batch_size=len(targets))
+        if not torch.isfinite(losses["L_seg"]):
+            bad = [k for k, v in losses.items() if not torch.isfinite(v)]
+            raise FloatingPointError(f"non-finite segmenter loss at step {self.global_step}: {', '.join(bad)}")
+        return losses["L_seg"]
+
+    def validation_step(self, batch, batch_idx):
+        images, targets = batch
+        # Mask R-CNN computes its losses in train mode only; the backbone's
+        # batch norm is frozen, so this changes no state.
+        was_training = self.segmenter.training
+        self.segmenter.train()
+        losses = self.segmenter.losses(images, targets)
+        self.segmenter.train(was_training)
+        self.log("val/L_seg", losses["L_seg"], prog_bar=True, batch_size=len(targets), sync_dist=True)
+
+    def configure_optimizers(self):
+        params = [p for p in self.segmenter.parameters() if p.requires_grad]
+        if self.cfg.optimizer == "sgd":
+            opt = torch.optim.SGD(params, lr=self.cfg.lr, momentum=0.9, weight_decay=self.cfg.weight_decay)
+        else:
+            opt = torch.optim.AdamW(params, lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
+        warm, total = max(1, self.cfg.warmup_steps), max(1, self.cfg.steps)
+
+        def factor(step: int) -> float:
+            if step < warm:
+                return (step + 1) / warm
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def _train_videos(root: Path, n: int | None) -> list[str] | None:
+    if n is None:
+        return None
+    names = [r.name for r in Store(root).videos("train")]
+    return names[:n]
+
+
+def label_file(root: Path, split: str) -> Path:
+    return Path(root) / "labels" / f"pseudo_{split}.json"
+
+
+def _draw_detections(root: Path, images: list[dict[str, Any]], size: int, dets) -> list[np.ndarray]:
+    from torchvision.models.detection.roi_heads import paste_masks_in_image
+
+    out = []
+    for im, det in zip(images, dets):
+        frame = (load_image(root, im["file_name"], size).permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+        boxes = det.boxes.detach().float().cpu()
+        masks = []
+        if len(boxes):
+            pasted = paste_masks_in_image(det.masks.detach().float().cpu()[:, None], boxes, (size, size), padding=1)
+            masks = [m >= 0.5 for m in pasted[:, 0].numpy()]
+        out.append(overlay(frame, masks, boxes.tolist(), scale=max(1, 224 // size)))
+    return out
+
+
+def _viz_images(gt: dict[str, Any], n: int, seed: int) -> list[dict[str, Any]]:
+    if n <= 0 or not gt["images"]:
+        return []
+    rng = np.random.default_rng(seed)
+    idx = sorted(rng.choice(len(gt["images"]), size=min(n, len(gt["images"])), replace=False))
+    return [gt["images"][i] for i in idx]
+
+
+def _detect_fn(segmenter: Segmenter):
+    def detect(images: torch.Tensor):
+        segmenter.eval()
+        return segmenter.detect(images.to(next(segmenter.parameters()).device))
+
+    return detect
+
+
+def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig, log=print) -> dict[str, Any]:
+    """Train on ``root``'s pseudo labels, write checkpoints, the segmenter, AP before/after and figures."""
+    root, out = Path(root), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config_lib.save(cfg, out / "config.yaml")
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+
+    size = cfg.segmenter.image_size
+    videos = _train_videos(root, cfg.train_videos)
+    train = CocoInstances(root, label_file(root, "train"), size, videos=videos, skip_empty=cfg.skip_empty)
+    val_path = label_file(root, "val")
+    val = CocoInstances(root, val_path, size) if val_path.is_file() else None
+    if len(train) == 0:
+        raise ValueError(f"{label_file(root, 'train')}: no training images")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    train_loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, drop_last=len(train) > cfg.batch_size,
+                              collate_fn=collate_instances, num_workers=cfg.num_workers, generator=gen)
+    val_loader = (DataLoader(val, batch_size=cfg.batch_size, collate_fn=collate_instances,
+                             num_workers=cfg.num_workers) if val is not None and len(val) else None)
+
+    module = SegmenterModule(cfg)
+    has_gt = any(r.has_gt for r in Store(root).videos(cfg.eval_split))
+    gt = ground_truth_coco(root, cfg.eval_split, every=cfg.eval_every) if has_gt else None
+    viz_images = _viz_images(gt, cfg.viz, cfg.seed) if gt else []
+    ckpt_dir = out / "checkpoints"
+    last = ckpt_dir / "last.ckpt"
+    report: dict[str, Any] = {"train_images": len(train), "val_images": len(val) if val else 0}
+    resuming = last.is_file()
+    before_path = out / "eval_before.json"
+    if gt is not None and not before_path.is_file():
+        log(f"scoring the untrained segmenter on {len(gt['images'])} {cfg.eval_split} frames")
+        report["before"] = evaluate_detector(_detect_fn(module.segmenter), root, gt, size)
+        atomic_write_json(before_path, report["before"])
+    elif gt is not None:
+        report["before"] = read_json(before_path)
+    # Drawn now and kept on disk, so a resumed run still shows the untrained model.
+    before_files = [out / "viz" / f"before_{k:02d}.png" for k in range(len(viz_images))]
+    if viz_images and not all(p.is_file() for p in before_files):
+        with torch.no_grad():
+            imgs = torch.stack([load_image(root, im["file_name"], size) for im in viz_images])
+            for p, pic in zip(before_files, _draw_detections(root, viz_images, size, _detect_fn(module.segmenter)(imgs))):
+                write_image(p, pic)
+
+    checkpoint = L.pytorch.callbacks.ModelCheckpoint(
+        dirpath=ckpt_dir, filename="step{step}", save_last=True, every_n_train_steps=cfg.val_every,
+        save_top_k=1 if val_loader is not None else 0,
+        monitor="val/L_seg" if val_loader is not None else None, mode="min", auto_insert_metric_name=False,
+    )
+    trainer = L.Trainer(
+        max_steps=cfg.steps, accelerator=cfg.accelerator, devices=cfg.devices, precision=cfg.precision,
+        callbacks=[checkpoint], logger=L.pytorch.loggers.CSVLogger(out, name="logs"),  # a new version per session
+        val_check_interval=min(cfg.val_every, len(train_loader)) if val_loader is not None else None,
+        check_val_every_n_epoch=None if val_loader is not None else 1,
+        limit_val_batches=25, log_every_n_steps=min(10, cfg.steps), enable_model_summary=False,
+        num_sanity_val_steps=0, default_root_dir=out, gradient_clip_val=cfg.grad_clip or None,
+    )
+    if resuming:
+        log(f"{last}: resuming from step {torch.load(last, map_location='cpu', weights_only=False)['global_step']}")
+    trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resuming else None)
+
+    seg = module.segmenter
+    torch.save({"config": config_lib.to_dict(cfg.segmenter), "state_dict": seg.state_dict()},
+               out / "segmenter.pt.tmp")
+    (out / "segmenter.pt.tmp").replace(out / "segmenter.pt")
+    if gt is not None:
+        report["after"] = evaluate_detector(_detect_fn(seg), root, gt, size)
+        atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, **report})
+        log(format_ap(report["before"], f"before training ({cfg.eval_split}, {report['before']['images']} frames)"))
+        log(format_ap(report["after"], f"after training ({cfg.eval_split})"))
+    else:
+        log(f"{root}: no ground truth in the {cfg.eval_split} split, so no AP is computed")
+    if viz_images:
+        with torch.no_grad():
+            imgs = torch.stack([load_image(root, im["file_name"], size) for im in viz_images])
+            after_pics = _draw_detections(root, viz_images, size, _detect_fn(seg)(imgs))
+        items = []
+        for k, (im, after) in enumerate(zip(viz_images, after_pics)):
+            write_image(out / "viz" / f"detections_{k:02d}.png", grid([[read_image(before_files[k]), after]]))
+            items.append((f"{im['video']} frame {im['frame']}: before | after training", f"detections_{k:02d}.png"))
+        write_index(out / "viz" / "index.html", "Detections before and after segmenter training", items)
+    report["mask_AP50"] = mean_ap(report["after"]) if "after" in report else None
+    return report

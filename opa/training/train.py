@@ -1,0 +1,268 @@
+"""``opa train``: segmenter, dynamics and generator trained jointly (paper, Eq. 11).
+
+Lightning runs the loop: best and last checkpoints, ``--resume``, a progress
+bar, TensorBoard and CSV logs of every loss term, predicted frames logged as
+images, validation on the val split each epoch (MSE per predicted step
+against copying the input frame), seeds, mixed precision and multi-device
+training without code changes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Iterator
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Sampler
+
+from opa import config as config_lib
+from opa.config import option
+from opa.data.clips import ClipConfig, ClipDataset, collate_clips
+from opa.io import write_image
+from opa.model import OPA, ModelConfig
+from opa.training.pretrain_seg import PretrainSegConfig, label_file, pretrain_segmenter
+from opa.viz import grid
+
+
+@dataclass
+class OptimConfig:
+    lr_dynamics: float = option(1e-3, "Adam learning rate of D (the authors: 1e-3)")
+    lr_generator: float = option(1e-3, "Adam learning rate of G (the authors: 1e-3)")
+    lr_segmenter: float = option(1e-4, "Adam learning rate of the segmenter in joint training")
+    decay: float = option(0.99, "learning rates multiply by this each epoch (the authors: 0.99)")
+    grad_clip: float = option(10.0, "gradient norm clip; 0 turns it off")
+
+
+@dataclass
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    clips: ClipConfig = field(default_factory=lambda: ClipConfig(starts="random"))
+    val_clips: ClipConfig = field(default_factory=ClipConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    pretrain: PretrainSegConfig = field(default_factory=PretrainSegConfig)
+    max_epochs: int = option(30, "epochs over the training clips")
+    max_steps: int = option(-1, "stop after this many steps (-1: no limit)")
+    max_minutes: float | None = option(None, "stop after this much wall time (checkpoint kept)")
+    batch_size: int = option(4, "clips per step")
+    log_images: int = option(4, "val clips drawn (input, truth, prediction) each epoch")
+    seed: int = option(0, "seeds init, data order, random clip starts")
+    num_workers: int = option(0, "data-loading processes")
+    accelerator: str = option("auto", "cpu, gpu or auto")
+    devices: int = option(1, "devices (DDP when more than 1)")
+    strategy: str = option("auto", "Lightning strategy, e.g. ddp, ddp_spawn")
+    precision: str = option("32-true", "Lightning precision, e.g. 16-mixed or bf16-mixed on a GPU")
+
+    def __post_init__(self) -> None:
+        # One resolution everywhere: the clips are what the segmenter sees.
+        for c in (self.clips, self.val_clips):
+            if c.size != self.model.segmenter.image_size:
+                raise ValueError(f"clip size {c.size} must equal model.segmenter.image_size "
+                                 f"{self.model.segmenter.image_size}")
+
+
+class EpochSampler(Sampler[int]):
+    """A shuffle fixed by (seed, epoch), so a resumed run sees the same order as an uninterrupted one.
+
+    Lightning calls ``set_epoch`` each epoch; the dataset's random clip starts follow it too.
+    """
+
+    def __init__(self, dataset: ClipDataset, seed: int):
+        self.dataset, self.seed, self.epoch = dataset, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        self.dataset.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __iter__(self) -> Iterator[int]:
+        g = torch.Generator().manual_seed(self.seed * 100003 + self.epoch)
+        return iter(torch.randperm(len(self.dataset), generator=g).tolist())
+
+
+class OPAModule(L.LightningModule):
+    def __init__(self, cfg: TrainConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.save_hyperparameters({"config": config_lib.to_dict(cfg)})
+        self.model = OPA(cfg.model)
+        self.image_dir: Path | None = None
+        self._val: dict[str, list[torch.Tensor]] = {}
+        self._val_pics: list[np.ndarray] = []
+
+    def on_train_epoch_start(self) -> None:
+        # Mask R-CNN samples anchors and RoIs from the global RNG; seeding it from
+        # (seed, epoch) makes a resumed run repeat an uninterrupted one exactly.
+        torch.manual_seed(self.cfg.seed * 100003 + self.current_epoch)
+
+    def training_step(self, batch, batch_idx):
+        terms, _ = self.model.losses(batch["frames"], batch.get("targets"))
+        bad = [k for k, v in terms.items() if not torch.isfinite(v)]
+        if bad:
+            # Stop before the optimiser step: the last checkpoint stays the last good one.
+            raise FloatingPointError(
+                f"non-finite loss at step {self.global_step}: {', '.join(bad)} "
+                f"({', '.join(f'{k}={float(terms[k]):.4g}' for k in bad)}); the last checkpoint is kept")
+        bs = batch["frames"].shape[0]
+        for k, v in terms.items():
+            self.log(f"train/{k}", v, prog_bar=k in ("L", "L_pred"), batch_size=bs, sync_dist=False)
+        return terms["L"]
+
+    def on_validation_epoch_start(self) -> None:
+        self._val = {"mse": [], "copy": []}
+        self._val_pics = []
+
+    def validation_step(self, batch, batch_idx):
+        frames = batch["frames"]
+        steps = frames.shape[1] - 1
+        outs = self.model.rollout(frames[:, 0], steps)
+        pred = torch.stack([o["I_hat"] for o in outs], 1)
+        truth = frames[:, 1:]
+        mse = ((pred - truth) ** 2).mean(dim=(2, 3, 4))  # (B, K), mean per pixel on [0, 1]
+        copy = ((frames[:, :1] - truth) ** 2).mean(dim=(2, 3, 4))
+        self._val["mse"].append(mse.detach())
+        self._val["copy"].append(copy.detach())
+        need = self.cfg.log_images - len(self._val_pics)
+        for b in range(min(need, frames.shape[0])):
+            row_truth = [frames[b, t] for t in range(frames.shape[1])]
+            row_pred = [frames[b, 0]] + [pred[b, t] for t in range(steps)]
+            self._val_pics.append(grid([[_to_uint8(x) for x in row_truth], [_to_uint8(x) for x in row_pred]]))
+
+    def on_validation_epoch_end(self) -> None:
+        if not self._val.get("mse"):
+            return
+        mse = self.all_gather(torch.cat(self._val["mse"])).reshape(-1, self._val["mse"][0].shape[1])
+        copy = self.all_gather(torch.cat(self._val["copy"])).reshape(-1, self._val["copy"][0].shape[1])
+        self.log("val/mse", mse.mean(), prog_bar=True, rank_zero_only=True)
+        self.log("val/mse_copy_last", copy.mean(), rank_zero_only=True)
+        for k in range(mse.shape[1]):
+            self.log(f"val/mse_step{k + 1}", mse[:, k].mean(), rank_zero_only=True)
+        if self._val_pics and self.trainer.is_global_zero:
+            sheet = grid([[p] for p in self._val_pics])
+            if self.image_dir is not None:
+                write_image(self.image_dir / f"val_epoch{self.current_epoch:03d}.png", sheet)
+            for logger in self.loggers:
+                exp = getattr(logger, "experiment", None)
+                if hasattr(exp, "add_image"):
+                    exp.add_image("val/truth_over_prediction", sheet, self.global_step, dataformats="HWC")
+
+    def configure_optimizers(self):
+        oc = self.cfg.optim
+        groups = [
+            {"params": list(self.model.dynamics.parameters()), "lr": oc.lr_dynamics},
+            {"params": list(self.model.generator.parameters()), "lr": oc.lr_generator},
+        ]
+        seg = [p for p in self.model.segmenter.parameters() if p.requires_grad]
+        if seg:
+            groups.append({"params": seg, "lr": oc.lr_segmenter})
+        opt = torch.optim.Adam(groups)
+        sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=oc.decay)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+
+
+def _to_uint8(x: torch.Tensor) -> np.ndarray:
+    return (x.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
+
+
+def load_segmenter_weights(model: OPA, path: str | Path) -> None:
+    """Segmenter weights written by ``opa pretrain-seg`` (``segmenter.pt``) into the model."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no segmenter checkpoint (made by `opa pretrain-seg DATA --out DIR`)")
+    blob = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(blob, dict) or "state_dict" not in blob:
+        raise ValueError(f"{path}: not a segmenter checkpoint written by opa pretrain-seg")
+    saved = blob.get("config", {})
+    ours = config_lib.to_dict(model.cfg.segmenter)
+    for key in ("backbone", "image_size"):
+        if key in saved and saved[key] != ours[key]:
+            raise ValueError(f"{path}: segmenter {key} is {saved[key]!r} but the model config says {ours[key]!r}")
+    model.segmenter.load_state_dict(blob["state_dict"])
+
+
+def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | Path | None = None,
+          resume: bool = False, log=print) -> dict[str, Any]:
+    """Train OPA on ``root`` into ``out``; returns the final validation metrics and paths."""
+    root, out = Path(root), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    last = out / "checkpoints" / "last.ckpt"
+    if last.is_file() and not resume:
+        raise ValueError(f"{out}: holds a run already ({last}); pass --resume to continue it or choose a new --out")
+    config_lib.save(cfg, out / "config.yaml")
+    labels = label_file(root, "train")
+    if not labels.is_file():
+        raise FileNotFoundError(f"{labels}: no pseudo labels; run `opa pseudo-label {root}` first")
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+
+    if segmenter is None and not resume:
+        seg_out = out / "pretrain-seg"
+        if (seg_out / "segmenter.pt").is_file():
+            segmenter = seg_out / "segmenter.pt"
+        else:
+            log(f"no --segmenter given: pre-training it first into {seg_out}")
+            pretrain_segmenter(root, seg_out, replace(cfg.pretrain, segmenter=cfg.model.segmenter), log=log)
+            segmenter = seg_out / "segmenter.pt"
+
+    module = OPAModule(cfg)
+    module.image_dir = out / "images"
+    if segmenter is not None and not resume:
+        load_segmenter_weights(module.model, segmenter)
+
+    train_ds = ClipDataset(root, "train", cfg.clips, with_gt=False, seed=cfg.seed, labels=labels)
+    if len(train_ds) == 0:
+        raise ValueError(f"{root}: no training clips (videos too short for {cfg.clips})")
+    val_ds = ClipDataset(root, "val", cfg.val_clips, with_gt=False)
+    # The loader gets its own generator: drawing its workers' base seed from the
+    # global RNG would shift Mask R-CNN's sampling differently after a resume.
+    train_loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=EpochSampler(train_ds, cfg.seed),
+                              collate_fn=collate_clips, num_workers=cfg.num_workers, drop_last=False,
+                              generator=torch.Generator().manual_seed(cfg.seed))
+    val_loader = (DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=collate_clips,
+                             num_workers=cfg.num_workers) if len(val_ds) else None)
+
+    # last.ckpt after every epoch (monitoring the step count, which always grows), and
+    # best.ckpt by val MSE when there is a val split.
+    callbacks: list[L.Callback] = [L.pytorch.callbacks.ModelCheckpoint(
+        dirpath=out / "checkpoints", filename="last", monitor="step", mode="max", save_top_k=1,
+        every_n_epochs=1, auto_insert_metric_name=False, enable_version_counter=False)]
+    if val_loader is not None:
+        callbacks.append(L.pytorch.callbacks.ModelCheckpoint(
+            dirpath=out / "checkpoints", filename="best", monitor="val/mse", mode="min", save_top_k=1,
+            every_n_epochs=1, auto_insert_metric_name=False, enable_version_counter=False))
+    # A new log version per (resumed) session: Lightning clears a version it reopens.
+    loggers = [L.pytorch.loggers.CSVLogger(out, name="logs")]
+    try:
+        loggers.append(L.pytorch.loggers.TensorBoardLogger(out, name="tensorboard"))
+    except ModuleNotFoundError:
+        log("tensorboard is not installed: logging to CSV only")
+    trainer = L.Trainer(
+        max_epochs=cfg.max_epochs, max_steps=cfg.max_steps,
+        max_time={"minutes": cfg.max_minutes} if cfg.max_minutes else None,
+        accelerator=cfg.accelerator, devices=cfg.devices, strategy=cfg.strategy, precision=cfg.precision,
+        callbacks=callbacks, logger=loggers, log_every_n_steps=1 if len(train_loader) < 10 else 10,
+        gradient_clip_val=cfg.optim.grad_clip or None, num_sanity_val_steps=0,
+        enable_model_summary=False, default_root_dir=out, use_distributed_sampler=cfg.devices > 1,
+    )
+    if resume and last.is_file():
+        log(f"{last}: resuming")
+    trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resume and last.is_file() else None)
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+    return {"metrics": metrics, "checkpoint": str(last), "out": str(out)}
+
+
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> OPA:
+    """The OPA model of a training checkpoint (``best.ckpt`` or ``last.ckpt``), in eval mode."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    blob = torch.load(path, map_location=map_location, weights_only=False)
+    try:
+        cfg = config_lib.load(TrainConfig, None, blob["hyper_parameters"]["config"])
+    except KeyError:
+        raise ValueError(f"{path}: not an opa train checkpoint") from None
+    module = OPAModule(cfg)
+    module.load_state_dict(blob["state_dict"])
+    return module.model.eval()

@@ -1,0 +1,121 @@
+"""opa train: the joint objective learns, checkpoints resume exactly, bad losses stop the run."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from opa import config as config_lib
+from opa.data.clips import ClipConfig, ClipDataset
+from opa.model import OPA
+from opa.training import train as train_mod
+from opa.training.train import TrainConfig, load_checkpoint, train
+
+TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+
+
+def _cfg(*overrides: str) -> TrainConfig:
+    return config_lib.load(TrainConfig, TINY, list(overrides))
+
+
+@pytest.fixture(scope="module")
+def pretrained(tiny_labels, tmp_path_factory) -> Path:
+    """A run whose segmenter was pre-trained first (no --segmenter), reused by the tests below."""
+    out = tmp_path_factory.mktemp("opa_run")
+    train(tiny_labels, out, _cfg(), log=lambda m: None)
+    return out
+
+
+def test_train_writes_checkpoints_logs_images_and_validates(pretrained):
+    out = pretrained
+    assert (out / "pretrain-seg" / "segmenter.pt").is_file()  # pre-trained first, since none was given
+    assert (out / "checkpoints" / "last.ckpt").is_file() and (out / "checkpoints" / "best.ckpt").is_file()
+    header = (out / "logs" / "version_0" / "metrics.csv").read_text().splitlines()[0]
+    for term in ("train/L", "train/L_pred", "train/L_con", "train/L_seg", "val/mse", "val/mse_copy_last",
+                 "val/mse_step1", "val/mse_step2"):
+        assert term in header
+    assert list((out / "images").glob("val_epoch*.png"))
+    assert list((out / "tensorboard").rglob("events.out.tfevents.*"))
+    model = load_checkpoint(out / "checkpoints" / "best.ckpt")
+    outs = model.rollout(torch.rand(1, 3, 64, 64), 2)
+    assert len(outs) == 2 and outs[1]["I_hat"].shape == (1, 3, 64, 64)
+
+
+def test_existing_run_needs_resume(pretrained, tiny_labels):
+    with pytest.raises(ValueError, match="--resume"):
+        train(tiny_labels, pretrained, _cfg(), log=lambda m: None)
+
+
+def _dyn_params(ckpt: Path) -> torch.Tensor:
+    sd = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    return torch.cat([v.flatten() for k, v in sorted(sd.items()) if k.startswith("model.dynamics.")])
+
+
+def test_resume_continues_exactly_as_an_uninterrupted_run(pretrained, tiny_labels, tmp_path):
+    seg = pretrained / "pretrain-seg" / "segmenter.pt"
+    quiet = lambda m: None  # noqa: E731
+    train(tiny_labels, tmp_path / "whole", _cfg("max_epochs=2"), segmenter=seg, log=quiet)
+    train(tiny_labels, tmp_path / "split", _cfg("max_epochs=1"), segmenter=seg, log=quiet)
+    train(tiny_labels, tmp_path / "split", _cfg("max_epochs=2"), segmenter=seg, resume=True, log=quiet)
+    whole = _dyn_params(tmp_path / "whole" / "checkpoints" / "last.ckpt")
+    split = _dyn_params(tmp_path / "split" / "checkpoints" / "last.ckpt")
+    assert torch.allclose(whole, split, atol=1e-6)
+    first = _dyn_params(pretrained / "checkpoints" / "last.ckpt")
+    assert not torch.allclose(first, whole)  # a second epoch did change the weights
+
+
+def test_nan_loss_stops_naming_the_term_and_keeps_the_checkpoint(pretrained, tiny_labels, tmp_path, monkeypatch):
+    seg = pretrained / "pretrain-seg" / "segmenter.pt"
+    train(tiny_labels, tmp_path, _cfg("max_epochs=1"), segmenter=seg, log=lambda m: None)
+    ckpt = tmp_path / "checkpoints" / "last.ckpt"
+    before = ckpt.read_bytes()
+    real = OPA.losses
+
+    def poisoned(self, frames, targets=None):
+        terms, outs = real(self, frames, targets)
+        terms["L_con"] = terms["L_con"] * float("nan")
+        return terms, outs
+
+    monkeypatch.setattr(OPA, "losses", poisoned)
+    with pytest.raises(FloatingPointError, match="L_con"):
+        train(tiny_labels, tmp_path, _cfg("max_epochs=2"), segmenter=seg, resume=True, log=lambda m: None)
+    assert ckpt.read_bytes() == before
+
+
+def test_tiny_model_overfits_one_clip(tiny_labels):
+    """Ten-fold drop of L on one clip; the image term L_pred must fall too, not only L_seg."""
+    torch.manual_seed(0)
+    cfg = _cfg()
+    model = OPA(cfg.model)
+    labels = tiny_labels / "labels" / "pseudo_train.json"
+    ds = ClipDataset(tiny_labels, "train", ClipConfig(size=64, start=2, stride=2, context=1, horizon=1),
+                     labels=labels)
+    item = next(ds[i] for i in range(len(ds)) if ds[i]["targets"][0]["boxes"].shape[0])
+    frames, targets = item["frames"][None], [[t] for t in item["targets"]]
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    first = None
+    for step in range(40):
+        terms, _ = model.losses(frames, targets)
+        if first is None:
+            first = {k: float(v) for k, v in terms.items()}
+        opt.zero_grad()
+        terms["L"].backward()
+        opt.step()
+        if float(terms["L"]) < first["L"] / 10 and float(terms["L_pred"]) < 0.8 * first["L_pred"]:
+            break
+    assert float(terms["L"]) < first["L"] / 10, (first, {k: float(v) for k, v in terms.items()})
+    assert float(terms["L_pred"]) < 0.8 * first["L_pred"]
+
+
+def test_two_processes_on_gloo(pretrained, tiny_labels, tmp_path):
+    """--devices 2 runs DDP over two CPU processes without code changes."""
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "opa.cli", "train", str(tiny_labels), "--config", str(TINY), "--out", str(out),
+           "--segmenter", str(pretrained / "pretrain-seg" / "segmenter.pt"),
+           "devices=2", "strategy=ddp", "accelerator=cpu", "max_steps=1"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert (out / "checkpoints" / "last.ckpt").is_file()

@@ -94,7 +94,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = train(args.data, args.out, cfg, segmenter=args.segmenter, resume=args.resume)
     m = result["metrics"]
     if "val/mse" in m:
-        print(f"{args.out}: val MSE {m['val/mse']:.5f} (copy-last {m.get('val/mse_copy_last', float('nan')):.5f})")
+        best = f", best {m['best_val/mse']:.5f} (best.ckpt)" if "best_val/mse" in m else ""
+        print(f"{args.out}: last val MSE {m['val/mse']:.5f}{best}; copy-last "
+              f"{m.get('val/mse_copy_last', float('nan')):.5f}")
     print(f"{args.out}: checkpoints in {Path(result['out']) / 'checkpoints'}")
     return 0
 

@@ -250,6 +250,9 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         log(f"{last}: resuming")
     trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resume and last.is_file() else None)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+    best = next((c for c in callbacks if getattr(c, "monitor", None) == "val/mse"), None)
+    if best is not None and best.best_model_score is not None:
+        metrics["best_val/mse"] = float(best.best_model_score)
     return {"metrics": metrics, "checkpoint": str(last), "out": str(out)}
 
 

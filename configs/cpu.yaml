@@ -3,7 +3,9 @@
 model:
   segmenter: {backbone: resnet18, init: none, image_size: 112}
   dynamics: {latent: 64, hidden: 64, layers: 4}
-  generator: {hourglass_features: 32, hourglass_depth: 2}
+  # F also sees the input pixels under each box (a residual on them): measured on 200 videos,
+  # it beats copy-last at every step in 15 minutes; features alone lose at step 1.
+  generator: {hourglass_features: 32, hourglass_depth: 2, appearance: features+pixels}
   entities: 6
   association: nearest
   loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 1.0, con_patch: 0.01, seg_frames: first}

@@ -17,11 +17,12 @@ object masks overlap, their weights are normalised so they never sum past 1
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torchvision.ops import roi_align
 
 from opa.config import option
 
@@ -32,6 +33,9 @@ class GeneratorConfig:
     hourglass_features: int = option(32, "features of the hourglass networks Psi and the refiner")
     hourglass_depth: int = option(2, "down/up-sampling levels of each hourglass")
     refine: bool = option(True, "refine I_un with a second hourglass (the paper); off: I_hat = I_un")
+    appearance: Literal["features", "features+pixels"] = option(
+        "features", "what F decodes: the patch features (the paper), or the features beside the input frame's "
+        "pixels under the entity's box, as a residual on them (G then starts as copy-last)")
 
 
 def paste(patch: torch.Tensor, boxes: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -54,18 +58,40 @@ def paste(patch: torch.Tensor, boxes: torch.Tensor, size: tuple[int, int]) -> to
 
 
 class FeatureToPixels(nn.Module):
-    """F: patch features -> RGB patch (conv 3x3 256 -> 64 -> 16 -> 3, sigmoid; the authors')."""
+    """F: patch features -> RGB patch (conv 3x3 256 -> 64 -> 16 -> 3, sigmoid; the authors').
 
-    def __init__(self, in_ch: int):
+    With ``pixels`` (the input frame's RGB under the box, same patch size) F also
+    sees them and predicts a correction in logit space, zero at start, so an
+    untrained F reproduces the object as it was.
+    """
+
+    def __init__(self, in_ch: int, pixel_channels: int = 0):
         super().__init__()
+        self.uses_pixels = pixel_channels > 0
         self.net = nn.Sequential(
-            nn.Conv2d(in_ch, 64, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(in_ch + pixel_channels, 64, 3, padding=1), nn.ReLU(),
             nn.Conv2d(64, 16, 3, padding=1), nn.ReLU(),
-            nn.Conv2d(16, 3, 3, padding=1), nn.Sigmoid(),
+            nn.Conv2d(16, 3, 3, padding=1),
         )
+        if self.uses_pixels:
+            nn.init.zeros_(self.net[-1].weight)
+            nn.init.zeros_(self.net[-1].bias)
 
-    def forward(self, f: torch.Tensor) -> torch.Tensor:
-        return self.net(f)
+    def forward(self, f: torch.Tensor, pixels: torch.Tensor | None = None) -> torch.Tensor:
+        if not self.uses_pixels:
+            return torch.sigmoid(self.net(f))
+        return torch.sigmoid(torch.logit(pixels.clamp(1e-3, 1 - 1e-3)) + self.net(torch.cat([f, pixels], 1)))
+
+
+def crop(image: torch.Tensor, boxes: torch.Tensor, patch: int) -> torch.Tensor:
+    """The pixels of ``image`` (B, 3, H, W) under normalised cxcywh ``boxes`` (B, N, 4): (B*N, 3, P, P)."""
+    b, n = boxes.shape[:2]
+    h, w = image.shape[-2:]
+    cx, cy, bw, bh = boxes.unbind(-1)
+    xyxy = torch.stack([(cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h], -1)
+    idx = torch.arange(b, device=image.device, dtype=image.dtype)[:, None, None].expand(b, n, 1)
+    rois = torch.cat([idx, xyxy.to(image.dtype)], -1).flatten(0, 1)
+    return roi_align(image, rois, output_size=patch, spatial_scale=1.0, sampling_ratio=2, aligned=True)
 
 
 class Hourglass(nn.Module):
@@ -105,7 +131,7 @@ class Generator(nn.Module):
     def __init__(self, cfg: GeneratorConfig):
         super().__init__()
         self.cfg = cfg
-        self.to_pixels = FeatureToPixels(cfg.feature_channels)
+        self.to_pixels = FeatureToPixels(cfg.feature_channels, 3 if cfg.appearance == "features+pixels" else 0)
         self.psi = Hourglass(6, 3, cfg.hourglass_features, cfg.hourglass_depth)
         self.refiner = Hourglass(3, 3, cfg.hourglass_features, cfg.hourglass_depth) if cfg.refine else None
         if self.refiner is not None:
@@ -126,7 +152,8 @@ class Generator(nn.Module):
         v = valid.float()[:, :, None, None, None]
         m_seg = paste(seg_masks.flatten(0, 1)[:, None], seg_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
         m_dyn = paste(dyn_masks.flatten(0, 1)[:, None], dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
-        rgb = self.to_pixels(dyn_feats.flatten(0, 1))  # F(f_dyn), (B*N, 3, P, P)
+        pixels = crop(image, seg_boxes, dyn_feats.shape[-1]) if self.to_pixels.uses_pixels else None
+        rgb = self.to_pixels(dyn_feats.flatten(0, 1), pixels)  # F(f_dyn), (B*N, 3, P, P)
         obj = paste(rgb, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
         weight = _normalise(m_dyn)
         i_obj = (weight * obj).sum(1)  # Eq. 5

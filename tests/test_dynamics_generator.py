@@ -88,3 +88,15 @@ def test_refiner_starts_as_identity_and_invalid_entities_draw_nothing():
     _, out, _ = _generate(n_valid=0)
     assert torch.allclose(out["I_hat"], out["I_un"].clamp(0, 1))
     assert out["M_dyn"].abs().sum() == 0 and out["I_obj"].abs().sum() == 0
+
+
+def test_pixel_appearance_starts_as_copy_of_the_object():
+    g = Generator(GeneratorConfig(feature_channels=8, refine=False, appearance="features+pixels"))
+    image = torch.zeros(1, 3, 32, 32)
+    image[:, 0, 8:24, 8:24] = 0.9  # a red square
+    box = torch.tensor([[[0.5, 0.5, 0.5, 0.5]]])  # exactly the square
+    ones = torch.ones(1, 1, 14, 14)
+    out = g(image, box, ones, box, torch.randn(1, 1, 8, 14, 14), ones, torch.tensor([[True]]))
+    inner = out["I_obj"][0, :, 10:22, 10:22]
+    assert torch.allclose(inner[0], torch.full_like(inner[0], 0.9), atol=0.02)
+    assert inner[1:].abs().max() < 0.02

@@ -140,6 +140,7 @@ class OPAModule(L.LightningModule):
         self.log("val/mse_copy_last", copy.mean(), rank_zero_only=True)
         for k in range(mse.shape[1]):
             self.log(f"val/mse_step{k + 1}", mse[:, k].mean(), rank_zero_only=True)
+            self.log(f"val/mse_copy_last_step{k + 1}", copy[:, k].mean(), rank_zero_only=True)
         if self._val_pics and self.trainer.is_global_zero:
             sheet = grid([[p] for p in self._val_pics])
             if self.image_dir is not None:

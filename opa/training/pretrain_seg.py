@@ -10,7 +10,7 @@ static ones included, before and after training.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -133,9 +133,19 @@ def _viz_images(gt: dict[str, Any], n: int, seed: int) -> list[dict[str, Any]]:
 
 
 def _detect_fn(segmenter: Segmenter):
+    """detect() for COCO AP: scores down to 0.05 as COCO evaluations customarily keep.
+
+    OPA itself uses the authors' fallback (0.7 first), which would leave AP only
+    the confident detections and understate it.
+    """
     def detect(images: torch.Tensor):
         segmenter.eval()
-        return segmenter.detect(images.to(next(segmenter.parameters()).device))
+        operating = segmenter.cfg
+        segmenter.cfg = replace(operating, score_thresholds=(0.05, 0.0))
+        try:
+            return segmenter.detect(images.to(next(segmenter.parameters()).device))
+        finally:
+            segmenter.cfg = operating
 
     return detect
 

@@ -24,6 +24,14 @@ from opa.data.store import encode_mask
 Detector = Callable[[torch.Tensor], list]  # images (B,3,S,S) -> per image: boxes, scores, masks (N,28,28)
 
 
+def binary_masks(det, boxes: torch.Tensor, height: int, width: int) -> np.ndarray:
+    """A detection's 28 x 28 mask probabilities pasted at ``boxes`` into (N, H, W) bool masks (> 0.5)."""
+    if boxes.numel() == 0:
+        return np.zeros((0, height, width), bool)
+    pasted = paste_masks_in_image(det.masks.detach().float().cpu()[:, None], boxes, (height, width), padding=1)
+    return pasted[:, 0].numpy() >= 0.5
+
+
 def detections_to_coco(dets, image_ids: list[int], size: int, height: int, width: int) -> list[dict[str, Any]]:
     """Detections at model resolution as COCO results on the stored frames (boxes scaled, masks pasted)."""
     out = []
@@ -34,12 +42,12 @@ def detections_to_coco(dets, image_ids: list[int], size: int, height: int, width
             continue
         scale = torch.tensor([sx, sy, sx, sy])
         full = boxes * scale
-        masks = paste_masks_in_image(det.masks.detach().float().cpu()[:, None], full, (height, width), padding=1)
-        for box, score, m in zip(full.tolist(), det.scores.detach().cpu().tolist(), masks[:, 0].numpy()):
+        masks = binary_masks(det, full, height, width)
+        for box, score, m in zip(full.tolist(), det.scores.detach().cpu().tolist(), masks):
             x0, y0, x1, y1 = box
             out.append({
                 "image_id": int(image_id), "category_id": 1, "score": float(score),
-                "bbox": [x0, y0, x1 - x0, y1 - y0], "segmentation": encode_mask(m >= 0.5),
+                "bbox": [x0, y0, x1 - x0, y1 - y0], "segmentation": encode_mask(m),
             })
     return out
 

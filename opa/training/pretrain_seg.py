@@ -23,7 +23,7 @@ from opa import config as config_lib
 from opa.config import option
 from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco, load_image
 from opa.data.store import Store
-from opa.evaluation.segmentation import evaluate_detector, format_ap, mean_ap
+from opa.evaluation.segmentation import binary_masks, evaluate_detector, format_ap, mean_ap
 from opa.io import atomic_write_json, read_image, read_json, write_image
 from opa.segmenter import Segmenter, SegmenterConfig, build_segmenter
 from opa.viz import grid, overlay, write_index
@@ -110,17 +110,12 @@ def label_file(root: Path, split: str) -> Path:
 
 
 def _draw_detections(root: Path, images: list[dict[str, Any]], size: int, dets) -> list[np.ndarray]:
-    from torchvision.models.detection.roi_heads import paste_masks_in_image
-
     out = []
     for im, det in zip(images, dets):
         frame = (load_image(root, im["file_name"], size).permute(1, 2, 0).numpy() * 255).astype(np.uint8)
         boxes = det.boxes.detach().float().cpu()
-        masks = []
-        if len(boxes):
-            pasted = paste_masks_in_image(det.masks.detach().float().cpu()[:, None], boxes, (size, size), padding=1)
-            masks = [m >= 0.5 for m in pasted[:, 0].numpy()]
-        out.append(overlay(frame, masks, boxes.tolist(), scale=max(1, 224 // size)))
+        out.append(overlay(frame, list(binary_masks(det, boxes, size, size)), boxes.tolist(),
+                           scale=max(1, 224 // size)))
     return out
 
 

@@ -90,6 +90,8 @@ def cmd_pretrain_seg(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from opa.training.train import TrainConfig, train
 
+    if args.model is not None:
+        args.overrides = [*args.overrides, f"method={args.model}"]
     cfg = _resolve(TrainConfig, args)
     result = train(args.data, args.out, cfg, segmenter=args.segmenter, resume=args.resume)
     m = result["metrics"]
@@ -98,6 +100,52 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"{args.out}: last val MSE {m['val/mse']:.5f}{best}; copy-last "
               f"{m.get('val/mse_copy_last', float('nan')):.5f}")
     print(f"{args.out}: checkpoints in {Path(result['out']) / 'checkpoints'}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from opa.evaluation.prediction import EvalConfig, format_table
+    from opa.evaluation.run import evaluate_run
+
+    for key in ("start", "stride", "context", "horizon"):
+        if getattr(args, f"clip_{key}") is not None:
+            args.overrides = [*args.overrides, f"clips.{key}={getattr(args, f'clip_{key}')}"]
+    cfg = _resolve(EvalConfig, args)
+    baselines = [b for b in (args.baselines or "").split(",") if b.strip()]
+    result = evaluate_run(args.data, args.checkpoint, baselines, args.out, cfg,
+                          log=lambda m: print(m, file=sys.stderr))
+    print(format_table(result["report"], markdown=False))
+    print(f"{result['out']}: metrics.json, metrics.md, figures (index.html)")
+    return 0
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    from opa.predict import Predictor, read_input, write_prediction
+
+    image, future = read_input(args.input, args.frame, args.steps if args.truth else 0, args.stride)
+    predictor = Predictor.from_checkpoint(args.checkpoint)
+    pred = predictor.predict(image, args.steps, log=lambda m: print(m, file=sys.stderr))
+    written = write_prediction(args.out, pred, future or None)
+    n = sum(len(o) for o in pred.objects)
+    print(f"{args.out}: {len(pred.frames)} predicted frame(s), {n} object record(s); {len(written)} files")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from opa.report import build_report
+
+    print(f"{build_report(args.run, args.out)}")
+    return 0
+
+
+def cmd_quickstart(args: argparse.Namespace) -> int:
+    from opa.evaluation.prediction import format_table
+    from opa.quickstart import QuickstartConfig, quickstart
+
+    cfg = _resolve(QuickstartConfig, args)
+    result = quickstart(args.out, cfg, log=lambda m: print(m, file=sys.stderr))
+    print(format_table(result["report"], markdown=False))
+    print(f"report: {result['page']}")
     return 0
 
 
@@ -157,8 +205,55 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--segmenter", type=Path, default=None,
                    help="segmenter.pt from opa pretrain-seg (default: pre-train one first into OUT/pretrain-seg)")
     p.add_argument("--resume", action="store_true", help="continue the run in OUT from its last checkpoint")
+    p.add_argument("--model", choices=["opa", "opa-oracle", "nofactor", "nofactor-gt"], default=None,
+                   help="what to train (same as method=...; default opa)")
     _add_config_args(p, TrainConfig)
     p.set_defaults(func=cmd_train)
+
+    from opa.evaluation.prediction import EvalConfig
+    from opa.quickstart import QuickstartConfig
+
+    p = sub.add_parser("evaluate", help="MSE, PSNR, SSIM, LPIPS and object errors against baselines",
+                       description="Evaluate a trained model and baselines on the same clips (the paper's protocol "
+                                   "by default: 112 px, input frame 4, stride 2, 3 predicted) and write one table "
+                                   "(Markdown + JSON) with figures.")
+    p.add_argument("data", type=Path, metavar="DATA", help="dataset folder")
+    p.add_argument("--checkpoint", type=Path, required=True, help="checkpoint file or run folder (opa train --out)")
+    p.add_argument("--baselines", default="copy-last",
+                   help="comma-separated: copy-last, NAME=CHECKPOINT, or a method name found as a run folder "
+                        "beside the checkpoint's (default copy-last)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default RUN/eval-SPLIT)")
+    for key in ("start", "stride", "context", "horizon"):
+        p.add_argument(f"--{key}", dest=f"clip_{key}", type=int, default=None, help=f"clips.{key}")
+    _add_config_args(p, EvalConfig)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("predict", help="predict K future frames and objects from an image or video",
+                       description="From an image (or a video's frame) predict K frames: PNGs, a GIF and "
+                                   "objects.json (per step, per object: box, score, RLE mask).")
+    p.add_argument("checkpoint", type=Path, metavar="CKPT", help="checkpoint file or run folder")
+    p.add_argument("input", type=Path, metavar="INPUT", help="image, video file, or a dataset video folder")
+    p.add_argument("--steps", type=int, default=3, help="frames to predict (default 3)")
+    p.add_argument("--frame", type=int, default=0, help="for a video: the input frame (default 0)")
+    p.add_argument("--stride", type=int, default=1, help="for a video: frames between predicted steps (default 1)")
+    p.add_argument("--truth", action=argparse.BooleanOptionalAction, default=True,
+                   help="for a video: show the real future beside the prediction in the GIF")
+    p.add_argument("--out", type=Path, default=Path("prediction"), help="output folder (default prediction)")
+    p.set_defaults(func=cmd_predict, overrides=[])
+
+    p = sub.add_parser("report", help="one HTML page for a run: config, metrics, curves, figures",
+                       description="Gather a training run's outputs (evaluation, logs, pseudo labels, segmenter) "
+                                   "into one self-contained HTML page.")
+    p.add_argument("run", type=Path, metavar="RUN", help="run folder (opa train --out)")
+    p.add_argument("--out", type=Path, default=None, help="page to write (default RUN/report.html)")
+    p.set_defaults(func=cmd_report, overrides=[])
+
+    p = sub.add_parser("quickstart", help="simulate, pseudo-label, train OPA and baselines, evaluate, report",
+                       description="The whole method end to end on a small simulated set, sized for a 2-core CPU "
+                                   "(under 30 minutes). Each stage skips work already done when run again.")
+    p.add_argument("--out", type=Path, default=Path("runs/quickstart"), help="output folder (default runs/quickstart)")
+    _add_config_args(p, QuickstartConfig)
+    p.set_defaults(func=cmd_quickstart)
 
     p = sub.add_parser("inspect", help="summarise a dataset folder",
                        description="Videos and frames per split, frame size, annotations, objects per video.")

@@ -23,8 +23,9 @@ from torch import nn
 
 from opa.association import associate
 from opa.config import option
+from opa.data.clips import largest_visible
 from opa.dynamics import Dynamics, DynamicsConfig, cxcywh_to_xyxy, xyxy_to_cxcywh
-from opa.generator import Generator, GeneratorConfig, paste
+from opa.generator import Generator, GeneratorConfig, crop, paste
 from opa.segmenter import Detections, Segmenter, SegmenterConfig, build_segmenter
 
 
@@ -94,12 +95,42 @@ def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: 
     return Entities(boxes, feats, masks, valid, scores)
 
 
-class OPA(nn.Module):
-    """Object-centric video prediction: predicts K frames and the objects in them from one frame."""
+def _gt_at(gt: dict[str, torch.Tensor], t: int, n: int, image_size: int, order: torch.Tensor | None = None
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Ground-truth objects of clip frame ``t`` as N entity slots: normalised cxcywh boxes, masks, visible, order.
 
-    def __init__(self, cfg: ModelConfig):
+    ``order`` (B, N) picks the objects (-1: an empty slot); when not given it is the
+    frame's visible objects, largest first. ``gt`` is a clip batch's ``gt`` (see
+    :class:`opa.data.clips.ClipDataset`): boxes (B, T, O, 4) xyxy pixels, masks
+    (B, T, O, S, S), visible (B, T, O), valid (B, O).
+    """
+    boxes, masks = gt["boxes"][:, t].float(), gt["masks"][:, t].float()
+    vis = gt["visible"][:, t] & gt["valid"]
+    if order is None:
+        order = largest_visible(gt, t, n)
+    idx = order.clamp(min=0)
+    sel_boxes = torch.gather(boxes, 1, idx[..., None].expand(-1, -1, 4))
+    sel_masks = torch.gather(masks, 1, idx[..., None, None].expand(-1, -1, *masks.shape[-2:]))
+    sel_vis = torch.gather(vis, 1, idx) & (order >= 0)
+    cxcywh = xyxy_to_cxcywh(sel_boxes, image_size)
+    cxcywh = torch.where(sel_vis[..., None], cxcywh, cxcywh.new_tensor([0.5, 0.5, 0.1, 0.1]))
+    return cxcywh, sel_masks, sel_vis, order
+
+
+class OPA(nn.Module):
+    """Object-centric video prediction: predicts K frames and the objects in them from one frame.
+
+    With ``oracle`` (the ``opa-oracle`` baseline) the entities are the ground-truth
+    objects of the input frame (boxes and masks; features by RoIAlign at those boxes)
+    and the future targets of L_con are the same objects' ground truth, in place of the
+    segmenter's detections and the centroid association: the upper bound that needs
+    annotations, as CVP is in the paper.
+    """
+
+    def __init__(self, cfg: ModelConfig, oracle: bool = False):
         super().__init__()
         self.cfg = cfg
+        self.oracle = oracle
         self.segmenter: Segmenter = build_segmenter(cfg.segmenter)
         self.dynamics = Dynamics(cfg.dynamics)
         self.generator = Generator(cfg.generator)
@@ -122,18 +153,41 @@ class OPA(nn.Module):
         ent = select_entities(dets, self.cfg.entities, self.image_size, self.cfg.dynamics.patch_size)
         return ent, seg_losses
 
+    def encode_gt(self, image: torch.Tensor, gt: dict[str, torch.Tensor], t: int = 0,
+                  order: torch.Tensor | None = None) -> tuple[Entities, torch.Tensor]:
+        """Entities from the ground truth of clip frame ``t`` (oracle): x from the boxes, m from the masks,
+        f by the segmenter's RoIAlign at the boxes. Returns them and the chosen objects' indices."""
+        n, p = self.cfg.entities, self.cfg.dynamics.patch_size
+        boxes, masks, vis, order = _gt_at(gt, t, n, self.image_size, order)
+        b = boxes.shape[0]
+        xyxy = cxcywh_to_xyxy(boxes, self.image_size)
+        feats, _ = self.segmenter.patches(image, list(xyxy))
+        feats = feats.view(b, n, *feats.shape[1:])
+        m = crop(masks.flatten(0, 1)[:, None], boxes.flatten(0, 1)[:, None], p).view(b, n, p, p)
+        ent = Entities(boxes, feats * vis[..., None, None, None], m * vis[..., None, None], vis, vis.float())
+        return ent, order
+
     def step(self, image: torch.Tensor, state: Entities) -> tuple[Entities, dict[str, Any]]:
         """One predicted step: D on the entities (Eq. 1), then G (Eq. 3) from the image I^t."""
         boxes, feats, masks = self.dynamics(state.boxes, state.feats, state.masks, state.valid)
         out = self.generator(image, state.boxes, state.masks, boxes, feats, masks, state.valid)
         nxt = Entities(boxes, feats, masks, state.valid, state.scores)
-        out.update({"boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
+        out.update({"boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
                     "feats": feats, "valid": state.valid, "scores": state.scores})
         return nxt, out
 
-    def rollout(self, image: torch.Tensor, steps: int) -> list[dict[str, Any]]:
-        """From one frame (B, 3, S, S), ``steps`` predicted frames; each predicted frame feeds the next step."""
-        state, _ = self.encode(image)
+    def rollout(self, image: torch.Tensor, steps: int, gt: dict[str, torch.Tensor] | None = None
+                ) -> list[dict[str, Any]]:
+        """From one frame (B, 3, S, S), ``steps`` predicted frames; each predicted frame feeds the next step.
+
+        ``gt`` (the clip's ground truth, its frame 0 the input) only for the oracle.
+        """
+        if self.oracle:
+            if gt is None or "masks" not in gt:
+                raise ValueError("opa-oracle needs the input frame's ground-truth boxes and masks")
+            state, _ = self.encode_gt(image, gt)
+        else:
+            state, _ = self.encode(image)
         outs = []
         for _ in range(steps):
             state, out = self.step(image, state)
@@ -162,28 +216,46 @@ class OPA(nn.Module):
                 matched[i, ok] = True
         return {"boxes": t_boxes, "feats": t_feats, "masks": t_masks, "matched": matched}
 
-    def losses(self, frames: torch.Tensor, targets: list[list[dict[str, torch.Tensor]]] | None = None
-               ) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+    def _oracle_targets(self, real: torch.Tensor, gt: dict[str, torch.Tensor], t: int, order: torch.Tensor
+                        ) -> dict[str, torch.Tensor]:
+        """The oracle's x_seg, p_seg: the tracked objects' own ground truth on clip frame ``t``."""
+        with torch.no_grad():
+            ent, _ = self.encode_gt(real, gt, t, order)
+        return {"boxes": ent.boxes, "feats": ent.feats, "masks": ent.masks, "matched": ent.valid}
+
+    def losses(self, frames: torch.Tensor, targets: list[list[dict[str, torch.Tensor]]] | None = None,
+               gt: dict[str, torch.Tensor] | None = None) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
         """L (Eq. 11) on a batch of clips (B, 1 + K, 3, S, S); ``targets[t]`` are frame t's pseudo labels.
+
+        ``gt`` (the clips' ground truth) is read by the oracle only.
 
         Returns the loss terms (``L``, ``L_pred``, ``L_con``, ``L_seg`` and parts) and the rollout.
         """
         lc = self.cfg.loss
         k_steps = frames.shape[1] - 1
         use_seg = targets is not None and lc.c2 > 0 and not self.cfg.freeze_segmenter
-        state, seg = self.encode(frames[:, 0], targets[0] if use_seg else None)
-        seg_terms = [seg] if seg else []
         b = frames.shape[0]
+        if self.oracle:
+            if gt is None or "masks" not in gt:
+                raise ValueError("opa-oracle trains on ground-truth boxes and masks; the clips have none")
+            state, order = self.encode_gt(frames[:, 0], gt)
+            seg = self.segmenter.losses(frames[:, 0], targets[0]) if use_seg else {}
+        else:
+            state, seg = self.encode(frames[:, 0], targets[0] if use_seg else None)
+        seg_terms = [seg] if seg else []
         # The real future frames' detections only pick targets (no gradient): one batched pass.
         with torch.no_grad():
-            future = self.segmenter.detect(frames[:, 1:].flatten(0, 1)) if k_steps else []
+            future = self.segmenter.detect(frames[:, 1:].flatten(0, 1)) if k_steps and not self.oracle else []
         image = frames[:, 0]
         l_pred, l_con, l_fg, l_box, l_patch = [], [], [], [], []
         outs = []
         for k in range(1, k_steps + 1):
             state, out = self.step(image, state)
             real = frames[:, k]
-            tgt = self._future_targets([future[i * k_steps + (k - 1)] for i in range(b)], state)
+            if self.oracle:
+                tgt = self._oracle_targets(real, gt, k, order)
+            else:
+                tgt = self._future_targets([future[i * k_steps + (k - 1)] for i in range(b)], state)
             if use_seg and lc.seg_frames == "all":
                 seg_terms.append(self.segmenter.losses(real, targets[k]))
             # u: the associated detections' binary masks in the image (Eq. 10).

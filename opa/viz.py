@@ -89,3 +89,39 @@ img{{image-rendering:pixelated;max-width:100%}} figcaption{{font-size:small;colo
 </body></html>
 """
     return atomic_write_text(path, page)
+
+
+def to_uint8(x) -> np.ndarray:
+    """A (3, H, W) float tensor in [0, 1] as an (H, W, 3) uint8 RGB image."""
+    return (x.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
+
+
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    """Save a matplotlib figure as PNG atomically (temporary name, then rename) and close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def caption(img: np.ndarray, text: str, height: int = 14) -> np.ndarray:
+    """``img`` with ``text`` written on a white strip above it (for row and column labels)."""
+    strip = np.full((height, img.shape[1], 3), 255, np.uint8)
+    scale = height / 30.0
+    cv2.putText(strip, text, (2, height - 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([strip, img], 0)
+
+
+def label_rows(rows: Sequence[Sequence[np.ndarray]], labels: Sequence[str]) -> list[list[np.ndarray]]:
+    """Prefix each row of a grid with a tile (the size of its images, as ``grid`` wants) holding its label."""
+    out = []
+    for row, text in zip(rows, labels):
+        tile = np.full(row[0].shape, 255, np.uint8)
+        for i, line in enumerate(text.split("\n")):
+            cv2.putText(tile, line, (3, 14 + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+        out.append([tile, *row])
+    return out

@@ -1,31 +1,96 @@
-"""Prediction error per predicted step, as the paper reports it.
+"""Video prediction metrics as the paper reports them (Table I), and the table itself.
 
-MSE is the mean over C x H x W of the squared error on the [0, 1] scale (the
-paper's and OCVP's form, not the per-frame sum of OpenSTL or SlotFormer), per
-predicted step, then mean and standard error (std / sqrt(N)) over test clips.
+Frame metrics, per predicted step k and per clip, then mean and standard error
+(std / sqrt(N)) over the test clips (one clip per video in the paper's protocol):
+
+- MSE: mean over C x H x W of the squared error on the [0, 1] scale (the paper's
+  and OCVP's form, not the per-frame sum of OpenSTL or SlotFormer).
+- PSNR (dB, data range 1, capped at 100 dB where a frame is reproduced exactly)
+  and SSIM (Gaussian window 11, sigma 1.5), both torchmetrics.
+- LPIPS: the ``lpips`` package, AlexNet, inputs in [0, 1] with ``normalize=True``
+  (the authors passed [0, 1] without it, so their numbers are on another scale).
+  Computed only when the AlexNet ImageNet weights are on this machine; else it
+  is reported as unavailable, with the file that would enable it.
+
+Object metrics, where the data has ground truth and the model predicts objects:
+entities are matched one-to-one to the ground-truth objects of the input frame
+(Hungarian on box IoU, pairs with IoU >= 0.5), then per step the distance in
+pixels (model resolution) between the predicted box centre and the object's true
+box centre, and the IoU of the predicted mask (pasted at the predicted box) with
+the true mask.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from opa.config import option
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
+from opa.viz import to_uint8
 
-Predictor = Callable[[torch.Tensor, int], torch.Tensor]  # (B, 3, S, S), K -> (B, K, 3, S, S)
+PSNR_CAP = 100.0
+LPIPS_ALEXNET = "alexnet-owt-7be5be79.pth"
+FRAME_METRICS = ("mse", "psnr", "ssim", "lpips")
+
+
+class Model(Protocol):
+    def rollout(self, image: torch.Tensor, steps: int, gt: dict[str, torch.Tensor] | None = None
+                ) -> list[dict[str, Any]]: ...
+
+
+@dataclass
+class EvalConfig:
+    clips: ClipConfig = field(default_factory=ClipConfig)
+    split: str = option("test", "split evaluated")
+    batch_size: int = option(8, "clips per forward pass")
+    lpips: bool = option(True, "compute LPIPS when the AlexNet weights are on this machine")
+    samples: int = option(6, "clips drawn in the qualitative figures")
+
+
+class CopyLast:
+    """The copy-last baseline: the input frame, repeated (no training)."""
+
+    method = "copy-last"
+
+    def rollout(self, image: torch.Tensor, steps: int, gt: dict[str, torch.Tensor] | None = None
+                ) -> list[dict[str, Any]]:
+        return [{"I_hat": image} for _ in range(steps)]
 
 
 def copy_last(context: torch.Tensor, steps: int) -> torch.Tensor:
-    """The copy-last baseline: the input frame, repeated."""
+    """(B, K, 3, S, S): the input frame repeated K times."""
     return context[:, None].expand(-1, steps, -1, -1, -1)
 
 
 def mse_per_step(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     """(B, K) mean per-pixel squared error on [0, 1] of (B, K, 3, H, W) frames."""
     return ((pred.float() - truth.float()) ** 2).mean(dim=(2, 3, 4))
+
+
+def psnr_per_step(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """(B, K) PSNR in dB (data range 1), capped at ``PSNR_CAP`` for an exact reproduction."""
+    from torchmetrics.functional.image import peak_signal_noise_ratio
+
+    b, k = pred.shape[:2]
+    p = peak_signal_noise_ratio(pred.flatten(0, 1).float(), truth.flatten(0, 1).float(), data_range=1.0,
+                                reduction="none", dim=(1, 2, 3))
+    return p.clamp(max=PSNR_CAP).nan_to_num(PSNR_CAP).view(b, k)
+
+
+def ssim_per_step(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """(B, K) SSIM (torchmetrics' defaults: Gaussian window 11, sigma 1.5, data range 1)."""
+    from torchmetrics.functional.image import structural_similarity_index_measure
+
+    b, k = pred.shape[:2]
+    s = structural_similarity_index_measure(pred.flatten(0, 1).float(), truth.flatten(0, 1).float(),
+                                            data_range=1.0, reduction="none")
+    return s.view(b, k)
 
 
 def mean_and_stderr(values: torch.Tensor) -> tuple[float, float]:
@@ -35,45 +100,227 @@ def mean_and_stderr(values: torch.Tensor) -> tuple[float, float]:
     return mean, (float(values.std(unbiased=True)) / math.sqrt(n) if n > 1 else float("nan"))
 
 
+# ---- LPIPS --------------------------------------------------------------------------------
+
+def lpips_weights_path() -> Path:
+    """Where torchvision (and so ``lpips``) looks for the AlexNet ImageNet weights: the torch hub cache."""
+    return Path(torch.hub.get_dir()) / "checkpoints" / LPIPS_ALEXNET
+
+
+def load_lpips() -> tuple[Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None, str]:
+    """LPIPS (AlexNet, ``normalize=True``) as ``fn(pred, truth) -> (N,)``, or None and the reason.
+
+    Never downloads and never stands in another network: without the AlexNet file in
+    the torch hub cache the metric is unavailable, and the message says where to put it.
+    """
+    path = lpips_weights_path()
+    if not path.is_file():
+        return None, (f"LPIPS unavailable: AlexNet weights {LPIPS_ALEXNET} not found at {path} "
+                      f"(copy them there, or set TORCH_HOME to a folder whose hub/checkpoints holds them)")
+    try:
+        import lpips
+    except ModuleNotFoundError:
+        return None, "LPIPS unavailable: the lpips package is not installed (pip install lpips)"
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # lpips still passes torchvision's deprecated `pretrained=`
+        net = lpips.LPIPS(net="alex", verbose=False).eval()
+
+    @torch.no_grad()
+    def fn(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+        return net(pred.float(), truth.float(), normalize=True).flatten()
+
+    return fn, f"LPIPS: lpips AlexNet, normalize=True, backbone from {path}"
+
+
+# ---- object metrics -----------------------------------------------------------------------
+
+def _box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    from torchvision.ops import box_iou
+
+    return box_iou(a.float(), b.float())
+
+
+def match_objects(entity_boxes: torch.Tensor, entity_valid: torch.Tensor, gt_boxes: torch.Tensor,
+                  gt_visible: torch.Tensor, min_iou: float = 0.5) -> list[tuple[int, int]]:
+    """One-to-one (entity, object) pairs at the input frame: Hungarian on box IoU, IoU >= ``min_iou``."""
+    from scipy.optimize import linear_sum_assignment
+
+    ents = torch.nonzero(entity_valid).flatten()
+    objs = torch.nonzero(gt_visible).flatten()
+    if len(ents) == 0 or len(objs) == 0:
+        return []
+    iou = _box_iou(entity_boxes[ents], gt_boxes[objs]).cpu().numpy()
+    rows, cols = linear_sum_assignment(-iou)
+    return [(int(ents[r]), int(objs[c])) for r, c in zip(rows, cols) if iou[r, c] >= min_iou]
+
+
+def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], context: int, size: int
+                  ) -> dict[str, list[list[float]]]:
+    """Per step, the centre errors (pixels) and mask IoUs of the matched objects of a batch."""
+    from opa.dynamics import cxcywh_to_xyxy
+    from opa.generator import paste
+
+    steps = len(outs)
+    centre: list[list[float]] = [[] for _ in range(steps)]
+    iou: list[list[float]] = [[] for _ in range(steps)]
+    matched, total = 0, 0
+    t0 = context - 1
+    for b in range(gt["boxes"].shape[0]):
+        vis0 = gt["visible"][b, t0] & gt["valid"][b]
+        inp = cxcywh_to_xyxy(outs[0]["boxes_in"][b].float(), size)
+        pairs = match_objects(inp, outs[0]["valid"][b], gt["boxes"][b, t0], vis0)
+        matched += len(pairs)
+        total += int(vis0.sum())
+        for k, out in enumerate(outs):
+            t = t0 + 1 + k
+            for e, o in pairs:
+                if not bool(gt["visible"][b, t, o]):
+                    continue
+                box = out["boxes"][b, e].float()
+                true = gt["boxes"][b, t, o].float()
+                tc = torch.stack([(true[0] + true[2]) / 2, (true[1] + true[3]) / 2])
+                centre[k].append(float(torch.linalg.vector_norm(box[:2] * size - tc)))
+                if "masks" in gt:
+                    m = paste(out["masks"][b, e][None, None].float(), box[None], (size, size))[0, 0] > 0.5
+                    g = gt["masks"][b, t, o].bool()
+                    union = (m | g).sum()
+                    iou[k].append(float((m & g).sum() / union) if union > 0 else 0.0)
+    return {"centre": centre, "iou": iou, "matched": [matched], "objects": [total]}
+
+
+# ---- the evaluation -----------------------------------------------------------------------
+
+def _summary(values: torch.Tensor) -> dict[str, Any]:
+    """(N, K) per-clip values -> per step and mean-over-steps, each mean and standard error."""
+    per_step = [mean_and_stderr(values[:, k]) for k in range(values.shape[1])]
+    mean, se = mean_and_stderr(values.mean(1))
+    return {"per_step": [{"mean": a, "stderr": b} for a, b in per_step], "mean": mean, "stderr": se}
+
+
+def _list_summary(values: list[float]) -> dict[str, Any]:
+    if not values:
+        return {"mean": float("nan"), "stderr": float("nan"), "n": 0}
+    m, se = mean_and_stderr(torch.tensor(values, dtype=torch.float64))
+    return {"mean": m, "stderr": se, "n": len(values)}
+
+
+
 @torch.no_grad()
-def evaluate_mse(predictors: dict[str, Predictor], root: str | Path, split: str = "test",
-                 clips: ClipConfig | None = None, batch_size: int = 8) -> dict[str, Any]:
-    """MSE per step (mean and standard error over clips) of each predictor on the same clips."""
-    clips = clips or ClipConfig()
-    ds = ClipDataset(root, split, clips, with_gt=False)
+def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None = None,
+             log: Callable[[str], None] = print) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Every model on the same clips of ``cfg.split``: the report (JSON-able) and drawings.
+
+    ``models`` maps a name to anything with ``rollout(image, steps, gt)`` returning per
+    step a dict with ``I_hat`` (and, for object-centric models, ``boxes_in``, ``boxes``,
+    ``masks``, ``valid``). The drawings are, per model, the predicted frames of the first
+    ``cfg.samples`` clips (``frames``: (n, T, H, W, 3) uint8, truth under ``"truth"``) and,
+    for object-centric models, the parts of the composite (``parts``).
+    """
+    from tqdm import tqdm
+
+    cfg = cfg or EvalConfig()
+    clips = cfg.clips
+    ds = ClipDataset(root, cfg.split, clips, with_gt=True)
     if len(ds) == 0:
-        raise ValueError(f"{root}: no {split} clips for {clips}")
-    per: dict[str, list[torch.Tensor]] = {name: [] for name in predictors}
-    for batch in DataLoader(ds, batch_size=batch_size, collate_fn=collate_clips):
+        raise ValueError(f"{root}: no {cfg.split} clips for {clips}")
+    lpips_fn, lpips_msg = load_lpips() if cfg.lpips else (None, "LPIPS not requested")
+    log(lpips_msg)
+    values: dict[str, dict[str, list[torch.Tensor]]] = {n: {m: [] for m in FRAME_METRICS} for n in models}
+    objects: dict[str, dict[str, list]] = {}
+    draw: dict[str, Any] = {"truth": [], "frames": {n: [] for n in models}, "parts": {}}
+    loader = DataLoader(ds, batch_size=cfg.batch_size, collate_fn=collate_clips)
+    for batch in tqdm(loader, desc=f"evaluate {cfg.split}", unit="batch", dynamic_ncols=True):
         frames = batch["frames"]
+        gt = batch["gt"]
         context, truth = frames[:, clips.context - 1], frames[:, clips.context:]
-        for name, fn in predictors.items():
-            per[name].append(mse_per_step(fn(context, truth.shape[1]), truth))
-    out: dict[str, Any] = {"split": split, "clips": len(ds), "metric": "MSE, mean per pixel on [0, 1]"}
-    for name, chunks in per.items():
-        m = torch.cat(chunks)  # (N, K)
-        steps = [mean_and_stderr(m[:, k]) for k in range(m.shape[1])]
-        mean, se = mean_and_stderr(m.mean(1))
-        out[name] = {"per_step": [{"mean": a, "stderr": b} for a, b in steps], "mean": mean, "stderr": se}
-    return out
+        steps = truth.shape[1]
+        need = min(max(0, cfg.samples - len(draw["truth"])), frames.shape[0])
+        draw["truth"].extend(np.stack([to_uint8(f) for f in clip]) for clip in frames[:need])
+        for name, model in models.items():
+            if getattr(model, "needs_gt", False) and (gt is None or "masks" not in gt):
+                raise ValueError(f"{name} needs ground-truth boxes and masks, and {root} has none")
+            outs = model.rollout(context, steps, gt)
+            pred = torch.stack([o["I_hat"] for o in outs], 1).float().clamp(0, 1)
+            v = values[name]
+            v["mse"].append(mse_per_step(pred, truth))
+            v["psnr"].append(psnr_per_step(pred, truth))
+            v["ssim"].append(ssim_per_step(pred, truth))
+            if lpips_fn is not None:
+                v["lpips"].append(lpips_fn(pred.flatten(0, 1), truth.flatten(0, 1)).view(pred.shape[:2]))
+            if gt is not None and "boxes_in" in outs[0]:
+                errs = object_errors(outs, gt, clips.context, frames.shape[-1])
+                acc = objects.setdefault(name, {"centre": [[] for _ in range(steps)],
+                                                "iou": [[] for _ in range(steps)], "matched": [], "objects": []})
+                for key in ("centre", "iou"):
+                    for k in range(steps):
+                        acc[key][k].extend(errs[key][k])
+                acc["matched"] += errs["matched"]
+                acc["objects"] += errs["objects"]
+            if need:
+                draw["frames"][name].extend(
+                    np.stack([to_uint8(context[i])] + [to_uint8(p) for p in pred[i]]) for i in range(need))
+                if "I_obj" in outs[0]:
+                    parts = draw["parts"].setdefault(name, [])
+                    for i in range(need):
+                        parts.append({key: np.stack([to_uint8(o[key][i].expand(3, -1, -1)) for o in outs])
+                                      for key in ("I_hat", "I_obj", "I_back", "I_synth")})
+    report: dict[str, Any] = {
+        "data": str(root), "split": cfg.split, "clips": len(ds),
+        "protocol": {"start": clips.start, "stride": clips.stride, "context": clips.context,
+                     "horizon": clips.horizon, "size": clips.size, "starts": clips.starts},
+        "notes": {"mse": "mean per pixel of the squared error on [0, 1] (the paper's form)",
+                  "psnr": f"dB, data range 1, capped at {PSNR_CAP:.0f}", "ssim": "torchmetrics, Gaussian 11, sigma 1.5",
+                  "lpips": lpips_msg, "stderr": "std / sqrt(clips), one clip per video in the paper's protocol"},
+        "lpips_available": lpips_fn is not None, "models": {},
+    }
+    for name in models:
+        entry: dict[str, Any] = {}
+        for metric in FRAME_METRICS:
+            if values[name][metric]:
+                entry[metric] = _summary(torch.cat(values[name][metric]).double())
+        if name in objects:
+            o = objects[name]
+            entry["objects"] = {
+                "matched": sum(o["matched"]), "objects": sum(o["objects"]),
+                "centre_error_px": [_list_summary(c) for c in o["centre"]],
+                "mask_iou": [_list_summary(c) for c in o["iou"]],
+            }
+        report["models"][name] = entry
+    return report, draw
 
 
-def model_predictor(model) -> Predictor:
-    """An OPA model as a predictor: rolled out from the context frame."""
-    def predict(context: torch.Tensor, steps: int) -> torch.Tensor:
-        model.eval()
-        return torch.stack([o["I_hat"] for o in model.rollout(context, steps)], 1)
-
-    return predict
-
-
-def format_mse(report: dict[str, Any]) -> str:
-    names = [k for k, v in report.items() if isinstance(v, dict) and "per_step" in v]
-    k = len(report[names[0]]["per_step"])
-    head = f"{'model':<12}" + "".join(f"{'step ' + str(i + 1):>20}" for i in range(k)) + f"{'mean':>20}"
-    lines = [f"{report['metric']}, {report['split']} split, {report['clips']} clips (mean +- standard error)", head]
-    for n in names:
-        r = report[n]
-        cells = "".join(f"{s['mean']:>11.6f} +-{s['stderr']:.6f}" for s in r["per_step"])
-        lines.append(f"{n:<12}{cells}{r['mean']:>11.6f} +-{r['stderr']:.6f}")
+def format_table(report: dict[str, Any], markdown: bool = True) -> str:
+    """One table like the paper's Table I: a row per model, mean +- standard error per step and overall."""
+    models = report["models"]
+    k = report["protocol"]["horizon"]
+    metrics = [m for m in FRAME_METRICS if any(m in v for v in models.values())]
+    head = ["model", "metric"] + [f"step {i + 1}" for i in range(k)] + ["mean"]
+    rows = []
+    for name, v in models.items():
+        for m in metrics:
+            if m not in v:
+                continue
+            digits = 6 if m in ("mse", "lpips") else (2 if m == "psnr" else 4)
+            cell = lambda s: f"{s['mean']:.{digits}f} ± {s['stderr']:.{digits}f}"
+            rows.append([name, m.upper()] + [cell(s) for s in v[m]["per_step"]] + [cell(v[m])])
+    lines = [f"{report['split']} split of {report['data']}, {report['clips']} clips; "
+             f"{report['notes']['mse']}; mean ± standard error over clips"]
+    if not report["lpips_available"]:
+        lines.append(report["notes"]["lpips"])
+    if markdown:
+        lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+    else:
+        widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
+        lines += ["  ".join(str(c).ljust(w) for c, w in zip(r, widths)) for r in [head] + rows]
+    obj = {n: v["objects"] for n, v in models.items() if "objects" in v}
+    if obj:
+        lines += ["", "Objects (matched to ground truth at the input frame, IoU >= 0.5): centre error in pixels "
+                      f"at {report['protocol']['size']} px, mask IoU, per step"]
+        for n, o in obj.items():
+            ce = ", ".join(f"{s['mean']:.2f}" for s in o["centre_error_px"])
+            iou = ", ".join(f"{s['mean']:.3f}" for s in o["mask_iou"])
+            lines.append(f"- {n}: {o['matched']}/{o['objects']} objects matched; centre error {ce}; mask IoU {iou}")
     return "\n".join(lines)

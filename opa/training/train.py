@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Literal
 
 import lightning as L
 import numpy as np
@@ -20,10 +20,11 @@ from torch.utils.data import DataLoader, Sampler
 from opa import config as config_lib
 from opa.config import option
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
-from opa.io import write_image
+from opa.io import atomic_write_json, read_json, write_image
 from opa.model import OPA, ModelConfig
+from opa.nofactor import NoFactor, NoFactorConfig
 from opa.training.pretrain_seg import PretrainSegConfig, label_file, pretrain_segmenter
-from opa.viz import grid
+from opa.viz import grid, to_uint8
 
 
 @dataclass
@@ -35,9 +36,16 @@ class OptimConfig:
     grad_clip: float = option(10.0, "gradient norm clip; 0 turns it off")
 
 
+METHODS = ("opa", "opa-oracle", "nofactor", "nofactor-gt")
+
+
 @dataclass
 class TrainConfig:
+    method: Literal["opa", "opa-oracle", "nofactor", "nofactor-gt"] = option(
+        "opa", "what is trained: OPA, OPA on ground-truth objects (the upper bound needing annotations), "
+        "the no-factor baseline, or no-factor given the input frame's ground-truth boxes")
     model: ModelConfig = field(default_factory=ModelConfig)
+    nofactor: NoFactorConfig = field(default_factory=NoFactorConfig)
     clips: ClipConfig = field(default_factory=lambda: ClipConfig(starts="random"))
     val_clips: ClipConfig = field(default_factory=ClipConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -83,12 +91,32 @@ class EpochSampler(Sampler[int]):
         return iter(torch.randperm(len(self.dataset), generator=g).tolist())
 
 
+def uses_segmenter(cfg: TrainConfig) -> bool:
+    return cfg.method in ("opa", "opa-oracle")
+
+
+def uses_ground_truth(cfg: TrainConfig) -> bool:
+    """The annotated baselines read the clips' ground truth (in training too); OPA never does."""
+    return cfg.method in ("opa-oracle", "nofactor-gt")
+
+
+def build_model(cfg: TrainConfig) -> OPA | NoFactor:
+    """The network ``cfg.method`` names; each has ``rollout(image, steps, gt)`` and ``losses(frames, targets, gt)``."""
+    if uses_segmenter(cfg):
+        model: OPA | NoFactor = OPA(cfg.model, oracle=cfg.method == "opa-oracle")
+    else:
+        model = NoFactor(cfg.nofactor, cfg.clips.size, with_boxes=cfg.method == "nofactor-gt")
+    model.method = cfg.method  # type: ignore[assignment]
+    model.needs_gt = uses_ground_truth(cfg)  # type: ignore[assignment]
+    return model
+
+
 class OPAModule(L.LightningModule):
     def __init__(self, cfg: TrainConfig):
         super().__init__()
         self.cfg = cfg
         self.save_hyperparameters({"config": config_lib.to_dict(cfg)})
-        self.model = OPA(cfg.model)
+        self.model = build_model(cfg)
         self.image_dir: Path | None = None
         self._val: dict[str, list[torch.Tensor]] = {}
         self._val_pics: list[np.ndarray] = []
@@ -99,7 +127,7 @@ class OPAModule(L.LightningModule):
         torch.manual_seed(self.cfg.seed * 100003 + self.current_epoch)
 
     def training_step(self, batch, batch_idx):
-        terms, _ = self.model.losses(batch["frames"], batch.get("targets"))
+        terms, _ = self.model.losses(batch["frames"], batch.get("targets"), batch.get("gt"))
         bad = [k for k, v in terms.items() if not torch.isfinite(v)]
         if bad:
             # Stop before the optimiser step: the last checkpoint stays the last good one.
@@ -118,7 +146,7 @@ class OPAModule(L.LightningModule):
     def validation_step(self, batch, batch_idx):
         frames = batch["frames"]
         steps = frames.shape[1] - 1
-        outs = self.model.rollout(frames[:, 0], steps)
+        outs = self.model.rollout(frames[:, 0], steps, batch.get("gt"))
         pred = torch.stack([o["I_hat"] for o in outs], 1)
         truth = frames[:, 1:]
         mse = ((pred - truth) ** 2).mean(dim=(2, 3, 4))  # (B, K), mean per pixel on [0, 1]
@@ -129,7 +157,7 @@ class OPAModule(L.LightningModule):
         for b in range(min(need, frames.shape[0])):
             row_truth = [frames[b, t] for t in range(frames.shape[1])]
             row_pred = [frames[b, 0]] + [pred[b, t] for t in range(steps)]
-            self._val_pics.append(grid([[_to_uint8(x) for x in row_truth], [_to_uint8(x) for x in row_pred]]))
+            self._val_pics.append(grid([[to_uint8(x) for x in row_truth], [to_uint8(x) for x in row_pred]]))
 
     def on_validation_epoch_end(self) -> None:
         if not self._val.get("mse"):
@@ -152,6 +180,10 @@ class OPAModule(L.LightningModule):
 
     def configure_optimizers(self):
         oc = self.cfg.optim
+        if not isinstance(self.model, OPA):
+            opt = torch.optim.Adam(self.model.parameters(), lr=oc.lr_dynamics)
+            sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=oc.decay)
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
         groups = [
             {"params": list(self.model.dynamics.parameters()), "lr": oc.lr_dynamics},
             {"params": list(self.model.generator.parameters()), "lr": oc.lr_generator},
@@ -163,9 +195,6 @@ class OPAModule(L.LightningModule):
         sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=oc.decay)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
 
-
-def _to_uint8(x: torch.Tensor) -> np.ndarray:
-    return (x.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
 
 
 def load_segmenter_weights(model: OPA, path: str | Path) -> None:
@@ -193,12 +222,14 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     if last.is_file() and not resume:
         raise ValueError(f"{out}: holds a run already ({last}); pass --resume to continue it or choose a new --out")
     config_lib.save(cfg, out / "config.yaml")
-    labels = label_file(root, "train")
-    if not labels.is_file():
+    labels: Path | None = label_file(root, "train")
+    if not uses_segmenter(cfg):
+        labels = None  # the no-factor baselines have no segmenter to train
+    elif not labels.is_file():
         raise FileNotFoundError(f"{labels}: no pseudo labels; run `opa pseudo-label {root}` first")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
 
-    if segmenter is None and not resume:
+    if segmenter is None and not resume and uses_segmenter(cfg):
         seg_out = out / "pretrain-seg"
         if (seg_out / "segmenter.pt").is_file():
             segmenter = seg_out / "segmenter.pt"
@@ -209,13 +240,22 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
 
     module = OPAModule(cfg)
     module.image_dir = out / "images"
-    if segmenter is not None and not resume:
+    if segmenter is not None and not resume and isinstance(module.model, OPA):
         load_segmenter_weights(module.model, segmenter)
+    # Where the run came from, for `opa evaluate` and `opa report` to find the data and figures.
+    run_info = {"data": str(root.resolve()), "method": cfg.method, "finished": False,
+                "segmenter": str(Path(segmenter).resolve()) if segmenter is not None else None}
+    if resume and (out / "run.json").is_file():
+        run_info = {**read_json(out / "run.json"), "finished": False}
+    atomic_write_json(out / "run.json", run_info)
 
-    train_ds = ClipDataset(root, "train", cfg.clips, with_gt=False, seed=cfg.seed, labels=labels)
+    with_gt = uses_ground_truth(cfg)
+    train_ds = ClipDataset(root, "train", cfg.clips, with_gt=with_gt, seed=cfg.seed, labels=labels)
     if len(train_ds) == 0:
         raise ValueError(f"{root}: no training clips (videos too short for {cfg.clips})")
-    val_ds = ClipDataset(root, "val", cfg.val_clips, with_gt=False)
+    if with_gt and not any(rec.has_gt for rec in train_ds.store.videos("train")):
+        raise ValueError(f"{root}: {cfg.method} needs ground truth, and the training videos have none")
+    val_ds = ClipDataset(root, "val", cfg.val_clips, with_gt=with_gt)
     # The loader gets its own generator: drawing its workers' base seed from the
     # global RNG would shift Mask R-CNN's sampling differently after a resume.
     train_loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=EpochSampler(train_ds, cfg.seed),
@@ -254,19 +294,36 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     best = next((c for c in callbacks if getattr(c, "monitor", None) == "val/mse"), None)
     if best is not None and best.best_model_score is not None:
         metrics["best_val/mse"] = float(best.best_model_score)
+    if trainer.is_global_zero:
+        atomic_write_json(out / "run.json", {**run_info, "finished": True, "metrics": metrics,
+                                             "steps": int(trainer.global_step)})
     return {"metrics": metrics, "checkpoint": str(last), "out": str(out)}
 
 
-def load_checkpoint(path: str | Path, map_location: str = "cpu") -> OPA:
-    """The OPA model of a training checkpoint (``best.ckpt`` or ``last.ckpt``), in eval mode."""
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> OPA | NoFactor:
+    """The model of a training checkpoint (``best.ckpt`` or ``last.ckpt``), in eval mode.
+
+    ``model.method`` says which (opa, opa-oracle, nofactor, nofactor-gt).
+    """
+    blob = _read_checkpoint(path, map_location)
+    module = OPAModule(_config_of(path, blob))
+    module.load_state_dict(blob["state_dict"])
+    return module.model.eval()
+
+
+def _read_checkpoint(path: str | Path, map_location: str = "cpu") -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
-    blob = torch.load(path, map_location=map_location, weights_only=False)
     try:
-        cfg = config_lib.load(TrainConfig, None, blob["hyper_parameters"]["config"])
-    except KeyError:
+        return torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as err:  # a truncated or foreign file: say which, not a pickle traceback
+        raise ValueError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from None
+
+
+def _config_of(path: str | Path, blob: dict[str, Any]) -> TrainConfig:
+    try:
+        return config_lib.load(TrainConfig, None, blob["hyper_parameters"]["config"])
+    except (KeyError, TypeError):
         raise ValueError(f"{path}: not an opa train checkpoint") from None
-    module = OPAModule(cfg)
-    module.load_state_dict(blob["state_dict"])
-    return module.model.eval()
+

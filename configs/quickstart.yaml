@@ -1,0 +1,12 @@
+# opa quickstart's defaults (opa/quickstart.py holds them all; these are the ones most often changed).
+# About 25 minutes on a 2-core CPU: 80 simulated videos of 16 frames (56 train / 8 val / 16 test),
+# a ResNet-18-FPN segmenter from random init pre-trained 150 steps, then OPA (7 min), OPA-oracle (4 min),
+# no-factor and no-factor-GT (2 min each) trained with the CPU settings of configs/cpu.yaml,
+# evaluated with copy-last on the test split by the paper's protocol (112 px, frames 4, 6, 8, 10).
+simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2"}
+pretrain: {steps: 150, batch_size: 4, warmup_steps: 30, val_every: 75, viz: 4}
+opa_minutes: 7.0
+oracle_minutes: 4.0
+nofactor_minutes: 2.0
+baselines: opa-oracle,nofactor,nofactor-gt
+evaluate: {split: test, samples: 6}

@@ -1,0 +1,102 @@
+"""``opa evaluate``: a trained model and its baselines on the same test clips, one table.
+
+A model is named by a checkpoint file or a run folder (``opa train --out``; its
+``checkpoints/best.ckpt``, else ``last.ckpt``). Baselines are ``copy-last`` (no
+training), ``NAME=PATH``, or a bare ``NAME`` found as a run folder beside the
+evaluated run (``runs/opa`` and ``runs/nofactor``, as ``opa quickstart`` lays them out).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+from opa import config as config_lib
+from opa.evaluation.figures import write_figures
+from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, format_table
+from opa.io import atomic_write_json, atomic_write_text, read_json
+from opa.viz import write_index
+
+
+def checkpoint_of(path: str | Path) -> Path:
+    """The checkpoint a path names: the file itself, or a run folder's best (else last) checkpoint."""
+    path = Path(path)
+    if path.is_dir():
+        for name in ("best.ckpt", "last.ckpt"):
+            if (path / "checkpoints" / name).is_file():
+                return path / "checkpoints" / name
+        raise FileNotFoundError(f"{path}: a folder without checkpoints/best.ckpt or last.ckpt (made by opa train)")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint or run folder")
+    return path
+
+
+def run_dir_of(checkpoint: Path) -> Path:
+    return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
+
+
+def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tuple[str, Path | None]]:
+    """Name -> (method, checkpoint) of the evaluated model and each baseline, in table order."""
+    from opa.training.train import METHODS
+
+    main = checkpoint_of(checkpoint)
+    run = run_dir_of(main)
+    out: dict[str, tuple[str, Path | None]] = {}
+    for item in baselines:
+        name, _, where = item.partition("=")
+        name = name.strip()
+        if not name:
+            continue
+        if name == "copy-last" and not where:
+            out[name] = ("copy-last", None)
+            continue
+        if where:
+            out[name] = ("", checkpoint_of(where))
+        elif name in METHODS:
+            sibling = run.parent / name
+            if not sibling.is_dir():
+                raise FileNotFoundError(f"baseline {name}: no run folder {sibling}; train it with "
+                                        f"`opa train DATA --model {name} --out {sibling}` or pass {name}=PATH")
+            out[name] = ("", checkpoint_of(sibling))
+        else:
+            raise ValueError(f"unknown baseline {name!r}: use copy-last, NAME=CHECKPOINT, or one of {METHODS}")
+    return {"__main__": ("", main), **out}
+
+
+def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str], out: str | Path | None,
+                 cfg: EvalConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Evaluate; write ``metrics.json``, ``metrics.md``, the figures and ``index.html`` into ``out``."""
+    from opa.training.train import load_checkpoint
+
+    specs = resolve_models(checkpoint, baselines)
+    main_ckpt = specs["__main__"][1]
+    assert main_ckpt is not None
+    out = Path(out) if out is not None else run_dir_of(main_ckpt) / f"eval-{cfg.split}"
+    out.mkdir(parents=True, exist_ok=True)
+    config_lib.save(cfg, out / "config.yaml")
+    models: dict[str, Any] = {}
+    sources: dict[str, str | None] = {}
+    for name, (method, ckpt) in specs.items():
+        if method == "copy-last":
+            models[name], sources[name] = CopyLast(), None
+            continue
+        model = load_checkpoint(ckpt)
+        key = model.method if name == "__main__" else name
+        if key in models:
+            key = f"{key} ({ckpt})"
+        models[key], sources[key] = model, str(ckpt)
+        log(f"{key}: {ckpt}")
+    report, draw = evaluate(models, data, cfg, log=log)
+    report["checkpoints"] = sources
+    atomic_write_json(out / "metrics.json", report)
+    atomic_write_text(out / "metrics.md", format_table(report) + "\n")
+    figures = write_figures(out, report, draw)
+    atomic_write_json(out / "figures.json", figures)
+    write_index(out / "index.html", f"opa evaluate: {data} ({cfg.split})", figures)
+    return {"report": report, "out": str(out), "figures": figures}
+
+
+def load_report(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "metrics.json"
+    return read_json(path)

@@ -1,0 +1,174 @@
+"""Prediction for users: from one image, K future frames and the objects in them.
+
+    from opa.predict import Predictor
+    p = Predictor.from_checkpoint("runs/opa/checkpoints/best.ckpt")
+    result = p.predict(image, steps=3)   # image: (H, W, 3) uint8 RGB
+    result.frames                        # (K, S, S, 3) uint8, S the model's resolution
+    result.objects[k]                    # step k: [{"entity", "box", "score", "mask"}, ...]
+
+Boxes are ``[x0, y0, x1, y1]`` in pixels of the predicted frames; masks are COCO
+RLE (pycocotools) at that size. Models that need ground truth (``opa-oracle``,
+``nofactor-gt``) cannot predict from an image alone.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import torch
+
+from opa.data.store import encode_mask
+from opa.io import atomic_write_json, write_image
+from opa.viz import caption, grid, overlay, to_uint8, write_gif
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff"}
+
+
+@dataclass
+class Prediction:
+    input: np.ndarray  # (S, S, 3) uint8, the input at model resolution
+    frames: np.ndarray  # (K, S, S, 3) uint8
+    objects: list[list[dict[str, Any]]] = field(default_factory=list)  # per step, per object
+
+    def to_json(self) -> dict[str, Any]:
+        return {"size": int(self.frames.shape[1]), "steps": [
+            {"step": k + 1, "objects": objs} for k, objs in enumerate(self.objects)]}
+
+
+class Predictor:
+    """A trained model (``opa train``) that predicts from single RGB images."""
+
+    def __init__(self, model: Any, image_size: int):
+        if getattr(model, "needs_gt", False):
+            raise ValueError(f"{model.method} needs ground-truth boxes of the input; it cannot predict from an image")
+        self.model = model.eval()
+        self.size = image_size
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path) -> "Predictor":
+        from opa.evaluation.run import checkpoint_of
+        from opa.training.train import load_checkpoint
+
+        model = load_checkpoint(checkpoint_of(path))
+        return cls(model, model.image_size)
+
+    def prepare(self, image: np.ndarray, log: Callable[[str], None] | None = None) -> np.ndarray:
+        """RGB uint8 (H, W, 3) at the model's resolution (resized bilinearly, with a message)."""
+        image = np.asarray(image)
+        if image.ndim == 2:
+            image = np.repeat(image[..., None], 3, -1)
+        if image.ndim != 3 or image.shape[2] not in (3, 4):
+            raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
+        image = image[..., :3]
+        if image.dtype != np.uint8:
+            image = (np.clip(image.astype(np.float32), 0, 1) * 255).round().astype(np.uint8)
+        if image.shape[:2] != (self.size, self.size):
+            if log is not None:
+                log(f"resizing the input from {image.shape[1]}x{image.shape[0]} to the model's {self.size}x{self.size}")
+            image = cv2.resize(image, (self.size, self.size), interpolation=cv2.INTER_LINEAR)
+        return np.ascontiguousarray(image)
+
+    @torch.no_grad()
+    def predict(self, image: np.ndarray, steps: int = 3, log: Callable[[str], None] | None = None) -> Prediction:
+        """``steps`` frames predicted from ``image``, and per step the objects' boxes, scores and masks."""
+        from opa.dynamics import cxcywh_to_xyxy
+        from opa.generator import paste
+
+        if steps < 1:
+            raise ValueError(f"steps must be at least 1, got {steps}")
+        rgb = self.prepare(image, log)
+        x = torch.from_numpy(rgb).permute(2, 0, 1).float().div(255)[None]
+        outs = self.model.rollout(x, steps)
+        frames = np.stack([to_uint8(o["I_hat"][0]) for o in outs])
+        objects: list[list[dict[str, Any]]] = []
+        for o in outs:
+            step: list[dict[str, Any]] = []
+            if "boxes" in o:
+                boxes = o["boxes"][0]
+                xyxy = cxcywh_to_xyxy(boxes, self.size)
+                masks = paste(o["masks"][0][:, None].float(), boxes, (self.size, self.size))[:, 0] > 0.5
+                for e in range(boxes.shape[0]):
+                    if not bool(o["valid"][0, e]):
+                        continue
+                    step.append({"entity": e, "box": [round(float(v), 2) for v in xyxy[e]],
+                                 "score": round(float(o["scores"][0, e]), 4),
+                                 "mask": encode_mask(masks[e].cpu().numpy())})
+            objects.append(step)
+        return Prediction(rgb, frames, objects)
+
+
+
+def read_input(path: str | Path, frame: int = 0, future: int = 0, stride: int = 1
+               ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The input image of ``path`` (an image, a video file or a dataset video folder) and, for
+    videos, the ``future`` real frames after it, ``stride`` apart."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.is_dir():
+        frames_dir = path / "frames" if (path / "frames").is_dir() else path
+        files = sorted(p for p in frames_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise ValueError(f"{path}: a folder without frame images")
+        frames = [_read_image(p) for p in files[frame: frame + future * stride + 1: stride]]
+    elif path.suffix.lower() in IMAGE_SUFFIXES:
+        return _read_image(path), []
+    else:
+        frames = _read_video(path, frame, future, stride)
+    if not frames:
+        raise ValueError(f"{path}: has no frame {frame}")
+    return frames[0], frames[1:]
+
+
+def _read_image(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"{path}: not an image OpenCV can read")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _read_video(path: Path, frame: int, future: int, stride: int) -> list[np.ndarray]:
+    import av
+
+    want = {frame + k * stride for k in range(future + 1)}
+    got: dict[int, np.ndarray] = {}
+    try:
+        with av.open(str(path)) as container:
+            for i, f in enumerate(container.decode(video=0)):
+                if i in want:
+                    got[i] = f.to_ndarray(format="rgb24")
+                if i >= max(want):
+                    break
+    except (av.error.FFmpegError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{path}: not an image or a video that can be read ({err})") from None
+    if frame not in got:
+        raise ValueError(f"{path}: the video has no frame {frame}")
+    return [got[i] for i in sorted(got)]
+
+
+def write_prediction(out: str | Path, pred: Prediction, truth: list[np.ndarray] | None = None) -> list[Path]:
+    """PNG per predicted frame, ``prediction.gif`` (input, then predictions; beside the real future
+    when given), ``objects.png`` (boxes and masks drawn) and ``objects.json``."""
+    from opa.data.store import decode_mask
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = [write_image(out / "input.png", pred.input)]
+    for k, f in enumerate(pred.frames):
+        written.append(write_image(out / f"pred_{k + 1:02d}.png", f))
+    seq = [pred.input, *pred.frames]
+    if truth:
+        size = pred.input.shape[0]
+        real = [pred.input] + [cv2.resize(t, (size, size), interpolation=cv2.INTER_LINEAR) for t in truth]
+        real += [real[-1]] * (len(seq) - len(real))
+        seq = [grid([[caption(r, "real"), caption(p, "predicted")]]) for r, p in zip(real, seq)]
+    written.append(write_gif(out / "prediction.gif", seq, fps=2))
+    drawn = [overlay(f, [decode_mask(o["mask"]) for o in objs], [o["box"] for o in objs], scale=2)
+             for f, objs in zip(pred.frames, pred.objects)]
+    if drawn:
+        written.append(write_image(out / "objects.png", grid([drawn])))
+    written.append(atomic_write_json(out / "objects.json", pred.to_json()))
+    return written

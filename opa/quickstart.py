@@ -1,0 +1,157 @@
+"""``opa quickstart``: the whole method, end to end, on a fresh machine in under 30 minutes.
+
+Stages, each skipped (or resumed) when its output is already there:
+
+1. simulate a small ShapeStacks-style set            -> OUT/data
+2. pseudo-label it from optical flow                 -> OUT/data/labels
+3. pre-train the segmenter on the pseudo labels      -> OUT/runs/pretrain-seg
+4. train OPA, OPA-oracle, no-factor, no-factor-GT    -> OUT/runs/<method>
+5. evaluate them with copy-last on the test split    -> OUT/runs/opa/eval-test
+6. write the report                                  -> OUT/report.html
+
+Every training stage is bounded in wall time (``*_minutes``), so the total is
+predictable on a 2-core CPU; ``configs/quickstart.yaml`` holds the same
+defaults as a file to edit.
+"""
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+from opa import config as config_lib
+from opa.config import option
+from opa.data.clips import ClipConfig
+from opa.data.simulate import SimConfig
+from opa.evaluation.prediction import EvalConfig
+from opa.io import atomic_write_json, read_json
+from opa.model import LossConfig, ModelConfig
+from opa.dynamics import DynamicsConfig
+from opa.generator import GeneratorConfig
+from opa.pseudo_labels import PseudoLabelConfig
+from opa.segmenter import SegmenterConfig
+from opa.training.pretrain_seg import PretrainSegConfig
+from opa.training.train import OptimConfig, TrainConfig
+
+_SEG = SegmenterConfig(backbone="resnet18", init="none", image_size=112)
+
+
+def _train_defaults() -> TrainConfig:
+    return TrainConfig(
+        model=ModelConfig(segmenter=_SEG, dynamics=DynamicsConfig(latent=64, hidden=64, layers=4),
+                          generator=GeneratorConfig(hourglass_features=32, hourglass_depth=2,
+                                                    appearance="features+pixels"),
+                          entities=6, loss=LossConfig(con_patch=0.01)),
+        clips=ClipConfig(size=112, starts="random", stride=2, context=1, horizon=3),
+        val_clips=ClipConfig(size=112, starts="fixed", start=4, stride=2, context=1, horizon=3),
+        optim=OptimConfig(lr_dynamics=1e-3, lr_generator=1e-3, lr_segmenter=1e-4, decay=0.99),
+        max_epochs=200, batch_size=4, log_images=4, accelerator="cpu")
+
+
+@dataclass
+class QuickstartConfig:
+    simulate: SimConfig = field(default_factory=lambda: SimConfig(videos=80, frames=16, workers=2, seed=0,
+                                                                  splits="0.7,0.1,0.2"))
+    pseudo_label: PseudoLabelConfig = field(default_factory=PseudoLabelConfig)
+    pretrain: PretrainSegConfig = field(default_factory=lambda: PretrainSegConfig(
+        segmenter=_SEG, steps=150, batch_size=4, lr=3e-4, warmup_steps=30, val_every=75, viz=4,
+        accelerator="cpu"))
+    train: TrainConfig = field(default_factory=_train_defaults)
+    evaluate: EvalConfig = field(default_factory=EvalConfig)
+    opa_minutes: float = option(7.0, "wall-time budget of OPA's joint training")
+    oracle_minutes: float = option(4.0, "wall-time budget of opa-oracle")
+    nofactor_minutes: float = option(2.0, "wall-time budget of nofactor and of nofactor-gt each")
+    baselines: str = option("opa-oracle,nofactor,nofactor-gt", "baselines trained beside OPA (comma-separated)")
+    pseudo_label_viz: int = option(6, "Fig. 4 figures of the pseudo labels")
+
+
+def _stage(log: Callable[[str], None], i: int, n: int, name: str, t0: float) -> None:
+    log(f"[{i}/{n}] {name} (at {(time.perf_counter() - t0) / 60:.1f} min)")
+
+
+def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callable[[str], None] = print
+               ) -> dict[str, Any]:
+    """Run (or resume) every stage into ``out``; returns timings and the evaluation report."""
+    from opa.data.simulate import simulate
+    from opa.evaluation.run import evaluate_run
+    from opa.pseudo_labels import format_quality, label_dataset
+    from opa.report import build_report
+    from opa.training.pretrain_seg import pretrain_segmenter
+    from opa.training.train import METHODS, train
+
+    cfg = cfg or QuickstartConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config_lib.save(cfg, out / "quickstart.yaml")
+    data, runs = out / "data", out / "runs"
+    baselines = [b.strip() for b in cfg.baselines.split(",") if b.strip()]
+    for b in baselines:
+        if b not in METHODS or b == "opa":
+            raise ValueError(f"quickstart baselines: {b!r} is not one of {[m for m in METHODS if m != 'opa']}")
+    methods = ["opa", *baselines]
+    n_stages = 5 + len(methods)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    state_file = out / "quickstart.json"
+    previous = read_json(state_file) if state_file.is_file() else {}
+
+    def timed(name: str, fn: Callable[[], Any]) -> Any:
+        start = time.perf_counter()
+        result = fn()
+        timings[name] = round(time.perf_counter() - start, 1)
+        atomic_write_json(state_file, {"timings_s": {**previous.get("timings_s", {}), **timings}})
+        return result
+
+    _stage(log, 1, n_stages, f"simulate {cfg.simulate.videos} videos -> {data}", t0)
+    timed("simulate", lambda: simulate(cfg.simulate, data, log=log))
+
+    _stage(log, 2, n_stages, "pseudo-label from optical flow", t0)
+    labelled = timed("pseudo_label", lambda: label_dataset(data, cfg.pseudo_label, log=lambda m: None,
+                                                            viz=cfg.pseudo_label_viz))
+    quality = {k: v for k, v in labelled["quality"].items() if v is not None}
+    if quality:
+        log(format_quality(quality))
+
+    seg_out = runs / "pretrain-seg"
+    _stage(log, 3, n_stages, f"pre-train the segmenter ({cfg.pretrain.steps} steps) -> {seg_out}", t0)
+    if (seg_out / "segmenter.pt").is_file():
+        log(f"{seg_out / 'segmenter.pt'}: done already")
+    else:
+        timed("pretrain_seg", lambda: pretrain_segmenter(data, seg_out, cfg.pretrain, log=log))
+
+    minutes = {"opa": cfg.opa_minutes, "opa-oracle": cfg.oracle_minutes,
+               "nofactor": cfg.nofactor_minutes, "nofactor-gt": cfg.nofactor_minutes}
+    trained_now = False
+    for i, method in enumerate(methods):
+        run = runs / method
+        _stage(log, 4 + i, n_stages, f"train {method} ({minutes[method]:g} min) -> {run}", t0)
+        info = read_json(run / "run.json") if (run / "run.json").is_file() else {}
+        if info.get("finished"):
+            log(f"{run}: done already")
+            continue
+        tcfg = replace(cfg.train, method=method, max_minutes=minutes[method])
+        resume = (run / "checkpoints" / "last.ckpt").is_file()
+        seg = seg_out / "segmenter.pt" if method in ("opa", "opa-oracle") else None
+        timed(f"train_{method}", lambda: train(data, run, tcfg, segmenter=seg, resume=resume, log=log))
+        trained_now = True
+
+    ev_out = runs / "opa" / f"eval-{cfg.evaluate.split}"
+    _stage(log, 4 + len(methods), n_stages, f"evaluate on the {cfg.evaluate.split} split -> {ev_out}", t0)
+    if (ev_out / "metrics.json").is_file() and not trained_now:
+        log(f"{ev_out / 'metrics.json'}: done already")
+        report = read_json(ev_out / "metrics.json")
+    else:
+        result = timed("evaluate", lambda: evaluate_run(data, runs / "opa", ["copy-last", *baselines], ev_out,
+                                                        cfg.evaluate, log=log))
+        report = result["report"]
+
+    _stage(log, n_stages, n_stages, f"report -> {out / 'report.html'}", t0)
+    page = timed("report", lambda: build_report(runs / "opa", out / "report.html"))
+    shutil.copyfile(ev_out / "metrics.md", out / "metrics.md")
+    total = time.perf_counter() - t0
+    atomic_write_json(state_file, {"timings_s": {**previous.get("timings_s", {}), **timings},
+                                   "last_run_s": round(total, 1)})
+    log(f"quickstart finished in {total / 60:.1f} min: {page}")
+    return {"report": report, "page": str(page), "timings_s": timings, "seconds": total}

@@ -1,0 +1,234 @@
+"""opa evaluate, the baselines, predict and report: metrics on known values, tables, files users open."""
+from __future__ import annotations
+
+import base64
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from opa import config as config_lib
+from opa.cli import main
+from opa.data.clips import ClipConfig, ClipDataset
+from opa.evaluation import prediction as P
+from opa.evaluation.run import evaluate_run
+from opa.predict import Predictor, read_input, write_prediction
+from opa.report import build_report
+from opa.training.train import TrainConfig, load_checkpoint, train
+
+TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+CLIPS = ClipConfig(start=1, stride=2, context=1, horizon=3, size=64)
+QUIET = lambda m: None  # noqa: E731
+
+
+def _cfg(*overrides: str) -> TrainConfig:
+    return config_lib.load(TrainConfig, TINY, list(overrides))
+
+
+def _eval_cfg(**kw) -> P.EvalConfig:
+    return P.EvalConfig(clips=CLIPS, split="train", batch_size=2, samples=2, **kw)
+
+
+# ---- metrics on known values -------------------------------------------------------------
+
+def test_mse_is_mean_per_pixel_on_unit_scale():
+    truth = torch.zeros(1, 2, 3, 4, 4)
+    pred = truth.clone()
+    pred[0, 0, :, 0, 0] = 1.0  # one pixel fully wrong in step 1
+    assert P.mse_per_step(pred, truth).tolist() == [[3 / (3 * 16), 0.0]]
+
+
+def test_psnr_on_known_error_and_cap_on_exact_frames():
+    truth = torch.zeros(1, 2, 3, 8, 8)
+    pred = truth.clone()
+    pred[0, 0] = 0.1  # MSE 0.01 -> 20 dB
+    psnr = P.psnr_per_step(pred, truth)
+    assert psnr[0, 0].item() == pytest.approx(20.0, abs=1e-4)
+    assert psnr[0, 1].item() == P.PSNR_CAP  # an exact copy is capped, not infinite
+
+
+def test_ssim_of_an_image_with_itself_is_one_and_lower_for_noise():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(1, 1, 3, 32, 32, generator=g)
+    assert P.ssim_per_step(x, x).item() == pytest.approx(1.0, abs=1e-6)
+    assert P.ssim_per_step(x, torch.rand(1, 1, 3, 32, 32, generator=g)).item() < 0.5
+
+
+def test_standard_error_is_std_over_sqrt_n():
+    m, se = P.mean_and_stderr(torch.tensor([1.0, 2.0, 3.0, 4.0]))
+    assert m == 2.5 and se == pytest.approx(np.std([1, 2, 3, 4], ddof=1) / 2)
+
+
+# ---- LPIPS: real loading code, weights the test makes -----------------------------------
+
+def test_lpips_unavailable_names_the_file_and_place(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty"))
+    fn, msg = P.load_lpips()
+    assert fn is None
+    assert P.LPIPS_ALEXNET in msg and str(tmp_path / "empty" / "hub" / "checkpoints") in msg
+
+
+def test_lpips_with_local_alexnet_weights(tmp_path, monkeypatch):
+    from torchvision.models import alexnet
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    path = P.lpips_weights_path()
+    path.parent.mkdir(parents=True)
+    torch.manual_seed(0)
+    torch.save(alexnet().state_dict(), path)
+    fn, msg = P.load_lpips()
+    assert fn is not None and str(path) in msg
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 3, 64, 64, generator=g)
+    assert fn(a, a).abs().max().item() < 1e-6
+    assert (fn(a, b) > 0).all()
+
+
+# ---- baselines and the evaluation run --------------------------------------------------
+
+@pytest.fixture(scope="module")
+def runs(tiny_labels, tmp_path_factory) -> Path:
+    """OPA and the three trained baselines, a few steps each, side by side as opa quickstart lays them out."""
+    root = tmp_path_factory.mktemp("runs")
+    train(tiny_labels, root / "opa", _cfg("max_steps=2"), log=QUIET)
+    seg = root / "opa" / "pretrain-seg" / "segmenter.pt"
+    for method in ("opa-oracle", "nofactor", "nofactor-gt"):
+        train(tiny_labels, root / method, _cfg("max_steps=2", f"method={method}"),
+              segmenter=seg if method == "opa-oracle" else None, log=QUIET)
+    return root
+
+
+def test_each_baseline_trains_and_predicts_frames(runs, tiny_labels):
+    ds = ClipDataset(tiny_labels, "val", ClipConfig(start=0, stride=1, context=1, horizon=2, size=64))
+    from opa.data.clips import collate_clips
+
+    batch = collate_clips([ds[0]])
+    for method in ("opa-oracle", "nofactor", "nofactor-gt"):
+        info = json.loads((runs / method / "run.json").read_text())
+        assert info["finished"] and info["method"] == method and info["steps"] == 2
+        model = load_checkpoint(runs / method / "checkpoints" / "last.ckpt")
+        assert model.method == method
+        outs = model.rollout(batch["frames"][:, 0], 2, batch["gt"])
+        assert len(outs) == 2 and outs[1]["I_hat"].shape == (1, 3, 64, 64)
+        if method in ("opa-oracle", "nofactor-gt"):
+            with pytest.raises(ValueError, match="ground-truth"):
+                model.rollout(batch["frames"][:, 0], 2)
+
+
+def test_oracle_entities_are_the_ground_truth_objects(runs, tiny_labels):
+    from opa.data.clips import collate_clips
+    from opa.dynamics import cxcywh_to_xyxy
+
+    model = load_checkpoint(runs / "opa-oracle" / "checkpoints" / "last.ckpt")
+    ds = ClipDataset(tiny_labels, "train", CLIPS)
+    batch = collate_clips([ds[0]])
+    gt = batch["gt"]
+    ent, order = model.encode_gt(batch["frames"][:, 0], gt)
+    vis = gt["visible"][0, 0] & gt["valid"][0]
+    assert int(ent.valid.sum()) == min(int(vis.sum()), model.cfg.entities)
+    for e in torch.nonzero(ent.valid[0]).flatten():
+        o = int(order[0, e])
+        assert torch.allclose(cxcywh_to_xyxy(ent.boxes[0, e], 64), gt["boxes"][0, 0, o], atol=1e-4)
+
+
+def test_evaluate_run_one_table_for_all_models(runs, tiny_labels, tmp_path):
+    out = tmp_path / "eval"
+    result = evaluate_run(tiny_labels, runs / "opa", ["copy-last", "opa-oracle", "nofactor", "nofactor-gt"],
+                          out, _eval_cfg(), log=QUIET)
+    rep = result["report"]
+    assert list(rep["models"]) == ["opa", "copy-last", "opa-oracle", "nofactor", "nofactor-gt"]
+    ds = ClipDataset(tiny_labels, "train", CLIPS)
+    direct = np.array([[np.mean((f[0] - f[k]) ** 2) for k in (1, 2, 3)]
+                       for f in (ds[i]["frames"].numpy() for i in range(len(ds)))])
+    cl = rep["models"]["copy-last"]["mse"]
+    assert [s["mean"] for s in cl["per_step"]] == pytest.approx(direct.mean(0).tolist(), rel=1e-5)
+    assert cl["mean"] == pytest.approx(direct.mean(), rel=1e-5)
+    assert cl["stderr"] == pytest.approx(direct.mean(1).std(ddof=1) / math.sqrt(len(direct)), rel=1e-4)
+    for name, v in rep["models"].items():
+        for metric in ("mse", "psnr", "ssim"):
+            assert len(v[metric]["per_step"]) == 3 and math.isfinite(v[metric]["mean"]), (name, metric)
+    # Object-centric models are scored on objects; the oracle's entities are the GT objects themselves.
+    assert "objects" in rep["models"]["opa"] and "objects" not in rep["models"]["nofactor"]
+    orc = rep["models"]["opa-oracle"]["objects"]
+    assert orc["matched"] == min(orc["objects"], orc["matched"]) and orc["matched"] > 0
+    md = (out / "metrics.md").read_text()
+    assert "| copy-last | MSE |" in md and "| nofactor-gt | SSIM |" in md
+    assert json.loads((out / "metrics.json").read_text())["models"]["opa"]["mse"]["mean"] == rep["models"]["opa"][
+        "mse"]["mean"]
+    figures = json.loads((out / "figures.json").read_text())
+    assert figures and all((out / f).is_file() for _, f in figures)
+    assert any(f.startswith("objects_opa") for _, f in figures)
+
+
+def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs, tiny_labels, tmp_path):
+    with pytest.raises(ValueError, match="unknown baseline"):
+        evaluate_run(tiny_labels, runs / "opa", ["cvp"], tmp_path, _eval_cfg(), log=QUIET)
+    with pytest.raises(FileNotFoundError, match="nope: no such checkpoint"):
+        evaluate_run(tiny_labels, runs / "nofactor", ["nofactor-gt", "mine=" + str(tmp_path / "nope")],
+                     tmp_path, _eval_cfg(), log=QUIET)
+
+
+def test_cli_evaluate_horizon_flag(runs, tiny_labels, tmp_path, capsys):
+    rc = main(["evaluate", str(tiny_labels), "--checkpoint", str(runs / "nofactor"), "--baselines", "copy-last",
+               "--split", "train", "--start", "0", "--stride", "1", "--horizon", "5", "clips.size=64",
+               "--no-lpips", "--out", str(tmp_path / "ev")])
+    assert rc == 0
+    rep = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert rep["protocol"]["horizon"] == 5 and len(rep["models"]["nofactor"]["mse"]["per_step"]) == 5
+    assert "nofactor" in capsys.readouterr().out
+
+
+# ---- predict and report -----------------------------------------------------------------
+
+def test_predictor_api_and_cli(runs, tiny_labels, tmp_path, capsys):
+    from opa.data.store import decode_mask
+    from opa.io import write_image
+
+    p = Predictor.from_checkpoint(runs / "opa")
+    image = (np.random.default_rng(0).random((80, 100, 3)) * 255).astype(np.uint8)
+    said = []
+    pred = p.predict(image, steps=3, log=said.append)
+    assert pred.frames.shape == (3, 64, 64, 3) and pred.frames.dtype == np.uint8
+    assert said and "resizing" in said[0]
+    assert len(pred.objects) == 3 and pred.objects[0]
+    o = pred.objects[2][0]
+    assert len(o["box"]) == 4 and 0 <= o["score"] <= 1 and decode_mask(o["mask"]).shape == (64, 64)
+
+    img = tmp_path / "in.png"
+    write_image(img, image)
+    assert main(["predict", str(runs / "opa"), str(img), "--steps", "2", "--out", str(tmp_path / "pred")]) == 0
+    files = {f.name for f in (tmp_path / "pred").iterdir()}
+    assert {"input.png", "pred_01.png", "pred_02.png", "prediction.gif", "objects.json"} <= files
+    assert len(json.loads((tmp_path / "pred" / "objects.json").read_text())["steps"]) == 2
+
+    video = next((tiny_labels / "videos").iterdir())
+    first, future = read_input(video, frame=1, future=2, stride=2)
+    assert first.shape == (64, 64, 3) and len(future) == 2
+    write_prediction(tmp_path / "vid", p.predict(first, 2), future)
+    assert (tmp_path / "vid" / "prediction.gif").is_file()
+
+    bad = tmp_path / "notes.txt"
+    bad.write_text("not an image")
+    assert main(["predict", str(runs / "opa"), str(bad), "--out", str(tmp_path / "x")]) == 2
+    assert "notes.txt" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="cannot predict"):
+        Predictor.from_checkpoint(runs / "nofactor-gt")
+
+
+def test_report_page_embeds_existing_images(runs, tiny_labels, tmp_path):
+    evaluate_run(tiny_labels, runs / "opa", ["copy-last", "nofactor"], runs / "opa" / "eval-train",
+                 _eval_cfg(), log=QUIET)
+    page = build_report(runs / "opa")
+    text = page.read_text()
+    for heading in ("Prediction metrics", "Fig. 3", "Fig. 6", "Fig. 4", "Fig. 5", "Configuration"):
+        assert heading in text
+    images = re.findall(r'src="data:image/(png|gif);base64,([A-Za-z0-9+/=]+)"', text)
+    assert len(images) >= 4
+    for kind, data in images:
+        raw = base64.b64decode(data)
+        assert raw[:4] == (b"\x89PNG" if kind == "png" else b"GIF8")
+    assert "nofactor" in text and "copy-last" in text

@@ -1,0 +1,38 @@
+"""opa quickstart: every stage runs, writes the report and table, and a second run skips finished work."""
+from __future__ import annotations
+
+import json
+
+from opa import config as config_lib
+from opa.cli import main
+from opa.quickstart import QuickstartConfig
+
+TINY_SEG = "{backbone: resnet18, init: none, image_size: 64, proposals_detect: 50, rois_per_image: 32}"
+TINY = [
+    "simulate.videos=5", "simulate.frames=12", "simulate.size=64", "simulate.max_height=3", "simulate.seed=3",
+    "simulate.splits=0.6,0.2,0.2", "simulate.workers=1", "pseudo_label.size=64",
+    f"pretrain.segmenter={TINY_SEG}", "pretrain.steps=2", "pretrain.batch_size=2", "pretrain.viz=1",
+    f"train.model.segmenter={TINY_SEG}", "train.model.generator.hourglass_features=8", "train.model.entities=3",
+    "train.clips.size=64", "train.val_clips.size=64", "train.max_steps=2", "train.batch_size=2",
+    "evaluate.clips.size=64", "evaluate.samples=1", "pseudo_label_viz=1",
+]
+
+
+def test_quickstart_runs_every_stage_then_skips_them(tmp_path, capsys):
+    out = tmp_path / "qs"
+    assert main(["quickstart", "--out", str(out), *TINY]) == 0
+    first = capsys.readouterr()
+    for stage in ("simulate", "pseudo-label", "pre-train the segmenter", "train opa ", "train opa-oracle",
+                  "train nofactor ", "train nofactor-gt", "evaluate", "report"):
+        assert stage in first.err, stage
+    report = json.loads((out / "runs" / "opa" / "eval-test" / "metrics.json").read_text())
+    assert list(report["models"]) == ["opa", "copy-last", "opa-oracle", "nofactor", "nofactor-gt"]
+    assert (out / "report.html").is_file() and "copy-last" in (out / "metrics.md").read_text()
+    assert "nofactor-gt" in first.out  # the table is printed
+    cfg = config_lib.load(QuickstartConfig, out / "quickstart.yaml")
+    assert cfg.pretrain.steps == 2 and cfg.train.model.entities == 3  # the resolved config is kept
+
+    assert main(["quickstart", "--out", str(out), *TINY]) == 0
+    again = capsys.readouterr().err
+    assert again.count("done already") == 6  # segmenter, four trainings, evaluation
+    assert "already complete" in again  # simulation resumed, nothing re-rendered

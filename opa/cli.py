@@ -107,7 +107,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from opa.evaluation.prediction import EvalConfig, format_table
     from opa.evaluation.run import evaluate_run
 
-    for key in ("start", "stride", "context", "horizon"):
+    for key in ("start", "stride", "horizon"):
         if getattr(args, f"clip_{key}") is not None:
             args.overrides = [*args.overrides, f"clips.{key}={getattr(args, f'clip_{key}')}"]
     cfg = _resolve(EvalConfig, args)
@@ -223,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated: copy-last, NAME=CHECKPOINT, or a method name found as a run folder "
                         "beside the checkpoint's (default copy-last)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default RUN/eval-SPLIT)")
-    for key in ("start", "stride", "context", "horizon"):
+    for key in ("start", "stride", "horizon"):
         p.add_argument(f"--{key}", dest=f"clip_{key}", type=int, default=None, help=f"clips.{key}")
     _add_config_args(p, EvalConfig)
     p.set_defaults(func=cmd_evaluate)

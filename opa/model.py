@@ -127,11 +127,12 @@ class OPA(nn.Module):
     annotations, as CVP is in the paper.
     """
 
-    def __init__(self, cfg: ModelConfig, oracle: bool = False):
+    def __init__(self, cfg: ModelConfig, oracle: bool = False, load_init: bool = True):
         super().__init__()
         self.cfg = cfg
         self.oracle = oracle
-        self.segmenter: Segmenter = build_segmenter(cfg.segmenter)
+        # load_init=False: a checkpoint will restore every weight, so the init files need not exist.
+        self.segmenter: Segmenter = build_segmenter(cfg.segmenter, load_weights=load_init)
         self.dynamics = Dynamics(cfg.dynamics)
         self.generator = Generator(cfg.generator)
         if cfg.freeze_segmenter:

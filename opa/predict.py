@@ -63,8 +63,14 @@ class Predictor:
         if image.ndim != 3 or image.shape[2] not in (3, 4):
             raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
         image = image[..., :3]
-        if image.dtype != np.uint8:
-            image = (np.clip(image.astype(np.float32), 0, 1) * 255).round().astype(np.uint8)
+        if image.dtype == np.uint16:
+            image = (image.astype(np.float32) / 257.0).round().astype(np.uint8)
+        elif np.issubdtype(image.dtype, np.floating):
+            if image.min() < 0 or image.max() > 1:
+                raise ValueError(f"a float image must hold values in [0, 1], got [{image.min():.3g}, {image.max():.3g}]")
+            image = (image * 255).round().astype(np.uint8)
+        elif image.dtype != np.uint8:
+            raise ValueError(f"expected a uint8, uint16 or float image, got {image.dtype}")
         if image.shape[:2] != (self.size, self.size):
             if log is not None:
                 log(f"resizing the input from {image.shape[1]}x{image.shape[0]} to the model's {self.size}x{self.size}")

@@ -139,9 +139,15 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
 
     ev_out = runs / "opa" / f"eval-{cfg.evaluate.split}"
     _stage(log, 4 + len(methods), n_stages, f"evaluate on the {cfg.evaluate.split} split -> {ev_out}", t0)
-    if (ev_out / "metrics.json").is_file() and not trained_now:
-        log(f"{ev_out / 'metrics.json'}: done already")
+    wanted = ["opa", "copy-last", *baselines]
+    stale = True
+    if (ev_out / "metrics.json").is_file() and (ev_out / "config.yaml").is_file() and not trained_now:
         report = read_json(ev_out / "metrics.json")
+        same_cfg = config_lib.to_dict(config_lib.load(EvalConfig, ev_out / "config.yaml")) == config_lib.to_dict(
+            cfg.evaluate)
+        stale = list(report["models"]) != wanted or not same_cfg
+    if not stale:
+        log(f"{ev_out / 'metrics.json'}: done already")
     else:
         result = timed("evaluate", lambda: evaluate_run(data, runs / "opa", ["copy-last", *baselines], ev_out,
                                                         cfg.evaluate, log=log))

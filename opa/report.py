@@ -17,6 +17,7 @@ import html
 from pathlib import Path
 from typing import Any
 
+from opa.evaluation.prediction import fmt, metric_rows
 from opa.io import atomic_write_text, read_json
 from opa.viz import save_figure
 
@@ -32,7 +33,7 @@ def _img(path: Path, caption: str) -> str:
 
 
 def _num(v: Any, digits: int = 3) -> str:
-    return "–" if v is None else f"{v:.{digits}f}"
+    return fmt(v, digits)
 
 
 def _missing(what: str, how: str) -> str:
@@ -46,24 +47,14 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 
 
 def metrics_table(report: dict[str, Any]) -> str:
-    k = report["protocol"]["horizon"]
-    head = ["model", "metric"] + [f"step {i + 1}" for i in range(k)] + ["mean"]
-    rows = []
-    for name, v in report["models"].items():
-        for m in ("mse", "psnr", "ssim", "lpips"):
-            if m not in v:
-                continue
-            d = 6 if m in ("mse", "lpips") else (2 if m == "psnr" else 4)
-            rows.append([name, m.upper()] + [f"{s['mean']:.{d}f} ± {s['stderr']:.{d}f}" for s in v[m]["per_step"]]
-                        + [f"{v[m]['mean']:.{d}f} ± {v[m]['stderr']:.{d}f}"])
-    out = _table(head, rows)
+    out = _table(*metric_rows(report))
     obj_rows = []
     for name, v in report["models"].items():
         o = v.get("objects")
         if o:
             obj_rows.append([name, f"{o['matched']}/{o['objects']}",
-                             ", ".join(f"{s['mean']:.2f}" for s in o["centre_error_px"]),
-                             ", ".join(f"{s['mean']:.3f}" for s in o["mask_iou"])])
+                             ", ".join(fmt(s["mean"], 2) for s in o["centre_error_px"]),
+                             ", ".join(fmt(s["mean"], 3) for s in o["mask_iou"])])
     if obj_rows:
         out += ("<p>Objects matched to ground truth at the input frame (IoU ≥ 0.5), per predicted step:</p>"
                 + _table(["model", "matched", "centre error (px)", "mask IoU"], obj_rows))

@@ -386,12 +386,14 @@ def _prepare_targets(
 # ---- building and initialising ---------------------------------------------------------------
 
 
-def build_segmenter(cfg: SegmenterConfig) -> Segmenter:
+def build_segmenter(cfg: SegmenterConfig, load_weights: bool = True) -> Segmenter:
     """A one-class Mask R-CNN (background + "object") initialised as ``cfg.init`` says.
 
     Weights are read from local files only: ``cfg.weights``, or torchvision's cache
     (``torch.hub.get_dir()/checkpoints/<file name of the weights URL>``). A missing
     file is a ``FileNotFoundError`` naming the path; nothing is ever downloaded.
+    ``load_weights=False`` builds the same network without reading them, for a
+    checkpoint that restores every weight anyway.
     """
     if cfg.init == "coco" and cfg.backbone != "resnet50":
         raise ValueError(
@@ -402,18 +404,17 @@ def build_segmenter(cfg: SegmenterConfig) -> Segmenter:
                          f"got {cfg.aspect_ratios}")
     if cfg.init == "none" and cfg.weights is not None:
         raise ValueError(f"weights {cfg.weights!r} given with init 'none'; use init 'coco' or 'imagenet' to load it")
-    path = _weights_path(cfg) if cfg.init != "none" else None  # fail before the slow build
+    path = _weights_path(cfg) if cfg.init != "none" and load_weights else None  # fail before the slow build
     model = _build_model(cfg)
     if cfg.init == "coco":
-        assert path is not None
-        _load_full(model, path)
+        if path is not None:
+            _load_full(model, path)
         # torchvision's COCO_V1 weights were trained with frozen BatchNorm at eps 0;
         # its own builder sets the same (models.detection._utils.overwrite_eps).
         for m in model.modules():
             if isinstance(m, FrozenBatchNorm2d):
                 m.eps = 0.0
-    elif cfg.init == "imagenet":
-        assert path is not None
+    elif cfg.init == "imagenet" and path is not None:
         _load_backbone(model, path)
     return Segmenter(cfg, model)
 

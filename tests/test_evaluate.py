@@ -157,8 +157,11 @@ def test_evaluate_run_one_table_for_all_models(runs, tiny_labels, tmp_path):
     assert orc["matched"] == min(orc["objects"], orc["matched"]) and orc["matched"] > 0
     md = (out / "metrics.md").read_text()
     assert "| copy-last | MSE |" in md and "| nofactor-gt | SSIM |" in md
-    assert json.loads((out / "metrics.json").read_text())["models"]["opa"]["mse"]["mean"] == rep["models"]["opa"][
-        "mse"]["mean"]
+    def no_nan(c):
+        raise AssertionError(f"metrics.json holds {c}, which strict JSON parsers reject")
+
+    saved = json.loads((out / "metrics.json").read_text(), parse_constant=no_nan)
+    assert saved["models"]["opa"]["mse"]["mean"] == rep["models"]["opa"]["mse"]["mean"]
     figures = json.loads((out / "figures.json").read_text())
     assert figures and all((out / f).is_file() for _, f in figures)
     assert any(f.startswith("objects_opa") for _, f in figures)
@@ -174,10 +177,11 @@ def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs
 
 def test_cli_evaluate_horizon_flag(runs, tiny_labels, tmp_path, capsys):
     rc = main(["evaluate", str(tiny_labels), "--checkpoint", str(runs / "nofactor"), "--baselines", "copy-last",
-               "--split", "train", "--start", "0", "--stride", "1", "--horizon", "5", "clips.size=64",
+               "--split", "train", "--start", "0", "--stride", "1", "--horizon", "5",
                "--no-lpips", "--out", str(tmp_path / "ev")])
     assert rc == 0
     rep = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert rep["protocol"]["size"] == 64  # the model's resolution, not the 112 px default
     assert rep["protocol"]["horizon"] == 5 and len(rep["models"]["nofactor"]["mse"]["per_step"]) == 5
     assert "nofactor" in capsys.readouterr().out
 

@@ -201,7 +201,7 @@ def _summary(values: torch.Tensor) -> dict[str, Any]:
 
 def _list_summary(values: list[float]) -> dict[str, Any]:
     if not values:
-        return {"mean": float("nan"), "stderr": float("nan"), "n": 0}
+        return {"mean": None, "stderr": None, "n": 0}
     m, se = mean_and_stderr(torch.tensor(values, dtype=torch.float64))
     return {"mean": m, "stderr": se, "n": len(values)}
 
@@ -222,6 +222,12 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
 
     cfg = cfg or EvalConfig()
     clips = cfg.clips
+    if clips.context != 1:
+        raise ValueError(f"clips.context is {clips.context}: the models predict from one input frame (context 1)")
+    for name, model in models.items():
+        size = getattr(model, "image_size", None)
+        if size is not None and size != clips.size:
+            raise ValueError(f"{name} works at {size} px but the clips are {clips.size} px; set clips.size={size}")
     ds = ClipDataset(root, cfg.split, clips, with_gt=True)
     if len(ds) == 0:
         raise ValueError(f"{root}: no {cfg.split} clips for {clips}")
@@ -239,8 +245,10 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
         need = min(max(0, cfg.samples - len(draw["truth"])), frames.shape[0])
         draw["truth"].extend(np.stack([to_uint8(f) for f in clip]) for clip in frames[:need])
         for name, model in models.items():
-            if getattr(model, "needs_gt", False) and (gt is None or "masks" not in gt):
-                raise ValueError(f"{name} needs ground-truth boxes and masks, and {root} has none")
+            needs = getattr(model, "needs_gt", False)
+            if needs and (gt is None or (getattr(model, "oracle", False) and "masks" not in gt)):
+                raise ValueError(f"{name} needs ground truth ({'boxes and masks' if getattr(model, 'oracle', False) else 'boxes'}), "
+                                 f"and the {cfg.split} clips of {root} have none")
             outs = model.rollout(context, steps, gt)
             pred = torch.stack([o["I_hat"] for o in outs], 1).float().clamp(0, 1)
             v = values[name]
@@ -291,20 +299,42 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
     return report, draw
 
 
-def format_table(report: dict[str, Any], markdown: bool = True) -> str:
-    """One table like the paper's Table I: a row per model, mean +- standard error per step and overall."""
+def finite_or_none(obj: Any) -> Any:
+    """The report with NaN / inf replaced by None, so the JSON is valid for strict parsers."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [finite_or_none(v) for v in obj]
+    return obj
+
+
+def fmt(value: float | None, digits: int) -> str:
+    """A number for a table; "–" for a missing one (None or NaN)."""
+    return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def metric_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the Table I layout: model, metric, each step and the mean as mean ± stderr."""
     models = report["models"]
     k = report["protocol"]["horizon"]
-    metrics = [m for m in FRAME_METRICS if any(m in v for v in models.values())]
     head = ["model", "metric"] + [f"step {i + 1}" for i in range(k)] + ["mean"]
     rows = []
     for name, v in models.items():
-        for m in metrics:
+        for m in FRAME_METRICS:
             if m not in v:
                 continue
-            digits = 6 if m in ("mse", "lpips") else (2 if m == "psnr" else 4)
-            cell = lambda s: f"{s['mean']:.{digits}f} ± {s['stderr']:.{digits}f}"
+            d = 6 if m in ("mse", "lpips") else (2 if m == "psnr" else 4)
+            cell = lambda s: f"{fmt(s['mean'], d)} ± {fmt(s['stderr'], d)}"  # noqa: E731
             rows.append([name, m.upper()] + [cell(s) for s in v[m]["per_step"]] + [cell(v[m])])
+    return head, rows
+
+
+def format_table(report: dict[str, Any], markdown: bool = True) -> str:
+    """One table like the paper's Table I: a row per model, mean +- standard error per step and overall."""
+    models = report["models"]
+    head, rows = metric_rows(report)
     lines = [f"{report['split']} split of {report['data']}, {report['clips']} clips; "
              f"{report['notes']['mse']}; mean ± standard error over clips"]
     if not report["lpips_available"]:
@@ -320,7 +350,7 @@ def format_table(report: dict[str, Any], markdown: bool = True) -> str:
         lines += ["", "Objects (matched to ground truth at the input frame, IoU >= 0.5): centre error in pixels "
                       f"at {report['protocol']['size']} px, mask IoU, per step"]
         for n, o in obj.items():
-            ce = ", ".join(f"{s['mean']:.2f}" for s in o["centre_error_px"])
-            iou = ", ".join(f"{s['mean']:.3f}" for s in o["mask_iou"])
+            ce = ", ".join(fmt(s["mean"], 2) for s in o["centre_error_px"])
+            iou = ", ".join(fmt(s["mean"], 3) for s in o["mask_iou"])
             lines.append(f"- {n}: {o['matched']}/{o['objects']} objects matched; centre error {ce}; mask IoU {iou}")
     return "\n".join(lines)

@@ -7,12 +7,13 @@ evaluated run (``runs/opa`` and ``runs/nofactor``, as ``opa quickstart`` lays th
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
 from opa import config as config_lib
 from opa.evaluation.figures import write_figures
-from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, format_table
+from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, finite_or_none, format_table
 from opa.io import atomic_write_json, atomic_write_text, read_json
 from opa.viz import write_index
 
@@ -72,7 +73,6 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
     assert main_ckpt is not None
     out = Path(out) if out is not None else run_dir_of(main_ckpt) / f"eval-{cfg.split}"
     out.mkdir(parents=True, exist_ok=True)
-    config_lib.save(cfg, out / "config.yaml")
     models: dict[str, Any] = {}
     sources: dict[str, str | None] = {}
     for name, (method, ckpt) in specs.items():
@@ -81,13 +81,19 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
             continue
         model = load_checkpoint(ckpt)
         key = model.method if name == "__main__" else name
-        if key in models:
-            key = f"{key} ({ckpt})"
+        n = 2
+        while key in models:  # two runs of one method: number them, the paths are in "checkpoints"
+            key = f"{model.method}-{n}"
+            n += 1
         models[key], sources[key] = model, str(ckpt)
         log(f"{key}: {ckpt}")
+        if name == "__main__" and model.image_size != cfg.clips.size:
+            log(f"clips at the model's {model.image_size} px (not {cfg.clips.size})")
+            cfg = replace(cfg, clips=replace(cfg.clips, size=model.image_size))
+    config_lib.save(cfg, out / "config.yaml")
     report, draw = evaluate(models, data, cfg, log=log)
     report["checkpoints"] = sources
-    atomic_write_json(out / "metrics.json", report)
+    atomic_write_json(out / "metrics.json", finite_or_none(report))
     atomic_write_text(out / "metrics.md", format_table(report) + "\n")
     figures = write_figures(out, report, draw)
     atomic_write_json(out / "figures.json", figures)

@@ -100,10 +100,10 @@ def uses_ground_truth(cfg: TrainConfig) -> bool:
     return cfg.method in ("opa-oracle", "nofactor-gt")
 
 
-def build_model(cfg: TrainConfig) -> OPA | NoFactor:
+def build_model(cfg: TrainConfig, load_init: bool = True) -> OPA | NoFactor:
     """The network ``cfg.method`` names; each has ``rollout(image, steps, gt)`` and ``losses(frames, targets, gt)``."""
     if uses_segmenter(cfg):
-        model: OPA | NoFactor = OPA(cfg.model, oracle=cfg.method == "opa-oracle")
+        model: OPA | NoFactor = OPA(cfg.model, oracle=cfg.method == "opa-oracle", load_init=load_init)
     else:
         model = NoFactor(cfg.nofactor, cfg.clips.size, with_boxes=cfg.method == "nofactor-gt")
     model.method = cfg.method  # type: ignore[assignment]
@@ -112,11 +112,11 @@ def build_model(cfg: TrainConfig) -> OPA | NoFactor:
 
 
 class OPAModule(L.LightningModule):
-    def __init__(self, cfg: TrainConfig):
+    def __init__(self, cfg: TrainConfig, load_init: bool = True):
         super().__init__()
         self.cfg = cfg
         self.save_hyperparameters({"config": config_lib.to_dict(cfg)})
-        self.model = build_model(cfg)
+        self.model = build_model(cfg, load_init)
         self.image_dir: Path | None = None
         self._val: dict[str, list[torch.Tensor]] = {}
         self._val_pics: list[np.ndarray] = []
@@ -306,7 +306,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> OPA | NoFact
     ``model.method`` says which (opa, opa-oracle, nofactor, nofactor-gt).
     """
     blob = _read_checkpoint(path, map_location)
-    module = OPAModule(_config_of(path, blob))
+    module = OPAModule(_config_of(path, blob), load_init=False)
     module.load_state_dict(blob["state_dict"])
     return module.model.eval()
 

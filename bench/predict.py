@@ -3,7 +3,7 @@
     python bench/predict.py [--config configs/cpu.yaml] [--checkpoint CKPT] [--repeats 5] [--batch 1]
 
 Without --checkpoint the weights are random (a trained model finds a similar number
-of objects, so the timing carries over). Prints the median of --repeats runs.
+of objects, so the timing carries over). Prints the median of --repeats runs, and a step's cost from the K=1 -> K=10 slope.
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="configs/cpu.yaml")
     ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
@@ -48,10 +48,12 @@ def main() -> None:
           f"{'checkpoint ' + args.checkpoint if args.checkpoint else 'random weights'}")
     seg = _median_s(lambda: model.segmenter.detect(image), args.repeats)
     print(f"segmenter forward (detect):      {seg * 1000:8.1f} ms")
+    times = {}
     for k in (1, 3, 10):
-        t = _median_s(lambda: model.rollout(image, k), args.repeats)
-        print(f"rollout K={k:<2} (detect + K steps): {t * 1000:8.1f} ms  = {t / seg:5.2f} x segmenter, "
-              f"{(t - seg) / k * 1000:7.1f} ms per step beyond it")
+        times[k] = _median_s(lambda: model.rollout(image, k), args.repeats)
+        print(f"rollout K={k:<2} (detect + K steps): {times[k] * 1000:8.1f} ms  = {times[k] / seg:5.2f} x segmenter")
+    # The slope between K=1 and K=10 is the cost of a step (D + G), free of the detect's noise.
+    print(f"per predicted step (D + G), from K=1 -> 10: {(times[10] - times[1]) / 9 * 1000:.1f} ms")
 
 
 if __name__ == "__main__":

@@ -95,14 +95,21 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     state_file = out / "quickstart.json"
-    previous = read_json(state_file) if state_file.is_file() else {}
+    # One entry per invocation: a rerun that skips finished stages keeps the first run's timings.
+    history = read_json(state_file).get("runs", []) if state_file.is_file() else []
+
+    def save_state(total: float | None = None) -> None:
+        entry = {"started": started, "seconds": timings, **({"total_s": round(total, 1)} if total else {})}
+        atomic_write_json(state_file, {"runs": [*history, entry]})
 
     def timed(name: str, fn: Callable[[], Any]) -> Any:
         start = time.perf_counter()
         result = fn()
         timings[name] = round(time.perf_counter() - start, 1)
-        atomic_write_json(state_file, {"timings_s": {**previous.get("timings_s", {}), **timings}})
+        save_state()
         return result
+
+    started = time.strftime("%Y-%m-%dT%H:%M:%S")
 
     _stage(log, 1, n_stages, f"simulate {cfg.simulate.videos} videos -> {data}", t0)
     timed("simulate", lambda: simulate(cfg.simulate, data, log=log))
@@ -157,7 +164,6 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
     page = timed("report", lambda: build_report(runs / "opa", out / "report.html"))
     shutil.copyfile(ev_out / "metrics.md", out / "metrics.md")
     total = time.perf_counter() - t0
-    atomic_write_json(state_file, {"timings_s": {**previous.get("timings_s", {}), **timings},
-                                   "last_run_s": round(total, 1)})
+    save_state(total)
     log(f"quickstart finished in {total / 60:.1f} min: {page}")
     return {"report": report, "page": str(page), "timings_s": timings, "seconds": total}

@@ -12,6 +12,14 @@ from opa.io import write_image
 from opa.viz import caption, grid, label_rows, save_figure, write_gif
 
 
+def _labelled(rows: list[list[np.ndarray]], row_labels: list[str], col_labels: list[str]) -> np.ndarray:
+    """A grid with a label tile before each row and a caption strip above each column."""
+    blank = np.full_like(rows[0][0], 255)
+    top = grid([[caption(blank, text)[:14] for text in ["", *col_labels]]])
+    body = grid(label_rows(rows, row_labels))
+    return np.concatenate([top, np.full((2, top.shape[1], 3), 255, np.uint8), body], 0)
+
+
 def qualitative_grid(draw: dict[str, Any], clip: int) -> np.ndarray:
     """Fig. 3 for one clip: ground truth, then each model, over the input and predicted steps."""
     truth = draw["truth"][clip]
@@ -19,11 +27,7 @@ def qualitative_grid(draw: dict[str, Any], clip: int) -> np.ndarray:
     for name, frames in draw["frames"].items():
         rows.append(list(frames[clip]))
         labels.append(name)
-    header = [caption(np.full_like(truth[0], 255), "")] + [
-        caption(np.full_like(truth[0], 255), "input" if t == 0 else f"t+{t}") for t in range(len(truth))]
-    body = grid(label_rows(rows, labels))
-    top = grid([[h[:14] for h in header]])
-    return np.concatenate([top, np.full((2, top.shape[1], 3), 255, np.uint8), body], 0)
+    return _labelled(rows, labels, ["input" if t == 0 else f"t+{t}" for t in range(len(truth))])
 
 
 def parts_grid(parts: dict[str, np.ndarray]) -> np.ndarray:
@@ -31,8 +35,8 @@ def parts_grid(parts: dict[str, np.ndarray]) -> np.ndarray:
     the synthesised pixels I_synth and the predicted frame I_hat."""
     keys = ("I_obj", "I_back", "I_synth", "I_hat")
     rows = [list(parts[k]) for k in keys]
-    return grid(label_rows(rows, ["objects\nI_obj", "background\nI_back", "synthesised\nI_synth",
-                                  "prediction\nI_hat"]))
+    return _labelled(rows, ["objects\nI_obj", "background\nI_back", "synthesised\nI_synth", "prediction\nI_hat"],
+                     [f"t+{k + 1}" for k in range(len(rows[0]))])
 
 
 def error_curves(report: dict[str, Any], path: Path) -> Path | None:

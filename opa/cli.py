@@ -90,8 +90,8 @@ def cmd_pretrain_seg(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from opa.training.train import TrainConfig, train
 
-    if args.model is not None:
-        args.overrides = [*args.overrides, f"method={args.model}"]
+    if args.model_name is not None:
+        args.overrides = [*args.overrides, f"method={args.model_name}"]
     cfg = _resolve(TrainConfig, args)
     result = train(args.data, args.out, cfg, segmenter=args.segmenter, resume=args.resume)
     m = result["metrics"]
@@ -205,7 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--segmenter", type=Path, default=None,
                    help="segmenter.pt from opa pretrain-seg (default: pre-train one first into OUT/pretrain-seg)")
     p.add_argument("--resume", action="store_true", help="continue the run in OUT from its last checkpoint")
-    p.add_argument("--model", choices=["opa", "opa-oracle", "nofactor", "nofactor-gt"], default=None,
+    # dest is not "model": that is the config's model section, which flag_overrides would read.
+    p.add_argument("--model", dest="model_name", choices=["opa", "opa-oracle", "nofactor", "nofactor-gt"], default=None,
                    help="what to train (same as method=...; default opa)")
     _add_config_args(p, TrainConfig)
     p.set_defaults(func=cmd_train)

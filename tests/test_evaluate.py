@@ -236,3 +236,11 @@ def test_report_page_embeds_existing_images(runs, tiny_labels, tmp_path):
         raw = base64.b64decode(data)
         assert raw[:4] == (b"\x89PNG" if kind == "png" else b"GIF8")
     assert "nofactor" in text and "copy-last" in text
+
+
+def test_cli_train_model_flag_picks_the_baseline(tiny_labels, tmp_path):
+    out = tmp_path / "nf"
+    assert main(["train", str(tiny_labels), "--config", str(TINY), "--model", "nofactor", "--out", str(out),
+                 "max_steps=1"]) == 0
+    assert json.loads((out / "run.json").read_text())["method"] == "nofactor"
+    assert load_checkpoint(out / "checkpoints" / "last.ckpt").method == "nofactor"

@@ -80,9 +80,6 @@ class Predictor:
     @torch.no_grad()
     def predict(self, image: np.ndarray, steps: int = 3, log: Callable[[str], None] | None = None) -> Prediction:
         """``steps`` frames predicted from ``image``, and per step the objects' boxes, scores and masks."""
-        from opa.dynamics import cxcywh_to_xyxy
-        from opa.generator import paste
-
         if steps < 1:
             raise ValueError(f"steps must be at least 1, got {steps}")
         rgb = self.prepare(image, log)
@@ -93,10 +90,9 @@ class Predictor:
         for o in outs:
             step: list[dict[str, Any]] = []
             if "boxes" in o:
-                boxes = o["boxes"][0]
-                xyxy = cxcywh_to_xyxy(boxes, self.size)
-                masks = paste(o["masks"][0][:, None].float(), boxes, (self.size, self.size))[:, 0] > 0.5
-                for e in range(boxes.shape[0]):
+                # M_dyn: G's paste of each entity's mask at its predicted box, the mask in the image.
+                xyxy, masks = o["boxes_xyxy"][0], o["M_dyn"][0, :, 0] > 0.5
+                for e in range(xyxy.shape[0]):
                     if not bool(o["valid"][0, e]):
                         continue
                     step.append({"entity": e, "box": [round(float(v), 2) for v in xyxy[e]],

@@ -32,10 +32,6 @@ def _img(path: Path, caption: str) -> str:
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
-def _num(v: Any, digits: int = 3) -> str:
-    return fmt(v, digits)
-
-
 def _missing(what: str, how: str) -> str:
     return f'<p class="missing">No {html.escape(what)} yet: <code>{html.escape(how)}</code></p>'
 
@@ -152,8 +148,8 @@ def build_report(run: str | Path, out: str | Path | None = None) -> Path:
             if q.is_file():
                 d = read_json(q)
                 mv = d.get("moved", {})
-                rows.append([split, f"{d.get('pseudo_masks', 0)}", _num(mv.get("precision")), _num(mv.get("recall")),
-                             _num(d.get("precision")), _num(d.get("recall"))])
+                rows.append([split, f"{d.get('pseudo_masks', 0)}", fmt(mv.get("precision"), 3), fmt(mv.get("recall"), 3),
+                             fmt(d.get("precision"), 3), fmt(d.get("recall"), 3)])
         if rows:
             parts.append("<p>Against simulator ground truth, one-to-one at mask IoU 0.5:</p>" + _table(
                 ["split", "pseudo masks", "moved: precision", "moved: recall", "all: precision", "all: recall"], rows))
@@ -168,8 +164,8 @@ def build_report(run: str | Path, out: str | Path | None = None) -> Path:
     seg_dir = Path(info["segmenter"]).parent if info.get("segmenter") else run / "pretrain-seg"
     if (seg_dir / "eval.json").is_file():
         ev = read_json(seg_dir / "eval.json")
-        rows = [[when, name, f"{ev[when][name]['objects']}", _num(ev[when][name]["box"]["AP50"]),
-                 _num(ev[when][name]["mask"]["AP"]), _num(ev[when][name]["mask"]["AP50"])]
+        rows = [[when, name, f"{ev[when][name]['objects']}", fmt(ev[when][name]["box"]["AP50"], 3),
+                 fmt(ev[when][name]["mask"]["AP"], 3), fmt(ev[when][name]["mask"]["AP50"], 3)]
                 for when in ("before", "after") if when in ev for name in ("all", "static", "moving")]
         parts.append(f"<p>COCO AP on the {html.escape(ev['split'])} split against ground truth:</p>"
                      + _table(["", "objects", "count", "box AP50", "mask AP", "mask AP50"], rows))

@@ -160,7 +160,6 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
                   ) -> dict[str, list[list[float]]]:
     """Per step, the centre errors (pixels) and mask IoUs of the matched objects of a batch."""
     from opa.dynamics import cxcywh_to_xyxy
-    from opa.generator import paste
 
     steps = len(outs)
     centre: list[list[float]] = [[] for _ in range(steps)]
@@ -183,7 +182,7 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
                 tc = torch.stack([(true[0] + true[2]) / 2, (true[1] + true[3]) / 2])
                 centre[k].append(float(torch.linalg.vector_norm(box[:2] * size - tc)))
                 if "masks" in gt:
-                    m = paste(out["masks"][b, e][None, None].float(), box[None], (size, size))[0, 0] > 0.5
+                    m = out["M_dyn"][b, e, 0] > 0.5  # G's paste of the entity's mask at its predicted box
                     g = gt["masks"][b, t, o].bool()
                     union = (m | g).sum()
                     iou[k].append(float((m & g).sum() / union) if union > 0 else 0.0)

@@ -14,7 +14,7 @@ from typing import Any, Callable
 from opa import config as config_lib
 from opa.evaluation.figures import write_figures
 from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, finite_or_none, format_table
-from opa.io import atomic_write_json, atomic_write_text, read_json
+from opa.io import atomic_write_json, atomic_write_text
 from opa.viz import write_index
 
 
@@ -100,9 +100,3 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
     write_index(out / "index.html", f"opa evaluate: {data} ({cfg.split})", figures)
     return {"report": report, "out": str(out), "figures": figures}
 
-
-def load_report(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    if path.is_dir():
-        path = path / "metrics.json"
-    return read_json(path)

@@ -20,6 +20,7 @@ from torch.utils.data import DataLoader, Sampler
 from opa import config as config_lib
 from opa.config import option
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
+from opa.evaluation.prediction import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
 from opa.model import OPA, ModelConfig
 from opa.nofactor import NoFactor, NoFactorConfig
@@ -149,8 +150,8 @@ class OPAModule(L.LightningModule):
         outs = self.model.rollout(frames[:, 0], steps, batch.get("gt"))
         pred = torch.stack([o["I_hat"] for o in outs], 1)
         truth = frames[:, 1:]
-        mse = ((pred - truth) ** 2).mean(dim=(2, 3, 4))  # (B, K), mean per pixel on [0, 1]
-        copy = ((frames[:, :1] - truth) ** 2).mean(dim=(2, 3, 4))
+        mse = mse_per_step(pred, truth)
+        copy = mse_per_step(copy_last(frames[:, 0], steps), truth)
         self._val["mse"].append(mse.detach())
         self._val["copy"].append(copy.detach())
         need = self.cfg.log_images - len(self._val_pics)

@@ -42,12 +42,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_import(args: argparse.Namespace) -> int:
     from opa.data.importers import ImportConfig, import_source
+    from opa.data.store import Store
 
     cfg = _resolve(ImportConfig, args)
     summary = import_source(args.src, args.out, cfg)
+    splits = ", ".join(f"{k} {v}" for k, v in Store(args.out).manifest["splits"].items())
     print(
         f"{args.out}: imported {len(summary['imported'])} video(s), "
-        f"{len(summary['resumed'])} already done, {len(summary['skipped'])} skipped"
+        f"{len(summary['resumed'])} already done, {len(summary['skipped'])} skipped; dataset: {splits}"
     )
     return 0
 

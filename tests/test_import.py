@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from opa import config as opa_config
+from opa.cli import main
 from opa.data import store
 from opa.data.importers import ImportConfig, import_source
+from opa.data.inspect import summarize
 from opa.io import read_json, write_image
 
 RED = (255, 0, 0)
@@ -25,9 +27,10 @@ def square_frame(i: int, size: int = 64, color=RED) -> np.ndarray:
     return f
 
 
-def write_mp4(path: Path, n: int, size: int = 64, fps: int = 10, color=RED) -> Path:
+def write_mp4(path: Path, n: int, size: int = 64, fps: int = 10, color=RED, faststart: bool = False) -> Path:
+    """An mp4 of the moving square; ``faststart`` puts the index (moov) before the frames."""
     codec = "libx264" if "libx264" in av.codecs_available else "mpeg4"
-    with av.open(str(path), "w") as c:
+    with av.open(str(path), "w", options={"movflags": "faststart"} if faststart else {}) as c:
         s = c.add_stream(codec, rate=fps)
         s.width = s.height = size
         s.pix_fmt = "yuv420p"
@@ -105,9 +108,11 @@ def test_clip_length_below_min_frames_is_config_error():
 
 
 def test_too_short_video_is_skipped_with_message(tmp_path):
-    src = write_mp4(tmp_path / "short.mp4", 6)
-    summary, msgs = run(src, tmp_path / "ds")
-    assert summary["imported"] == []
+    (tmp_path / "vids").mkdir()
+    src = write_mp4(tmp_path / "vids" / "short.mp4", 6)
+    write_mp4(tmp_path / "vids" / "long.mp4", 12)
+    summary, msgs = run(tmp_path / "vids", tmp_path / "ds")
+    assert summary["imported"] == ["long"]
     assert summary["skipped"][0]["source"] == str(src)
     assert any("short.mp4" in m and "6 frames" in m and "min_frames=11" in m for m in msgs)
 
@@ -131,6 +136,31 @@ def test_same_stem_in_two_folders_gets_unique_names(tmp_path):
         write_mp4(tmp_path / "vids" / d / "clip.mp4", 12)
     summary, _ = run(tmp_path / "vids", tmp_path / "ds")
     assert summary["imported"] == ["clip", "clip_2"]
+
+
+def test_truncated_video_with_its_index_is_imported_with_a_warning(tmp_path):
+    whole = write_mp4(tmp_path / "whole.mp4", 30, faststart=True)
+    with av.open(str(whole)) as c:
+        starts = [p.pos for p in c.demux(video=0) if p.size]
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(whole.read_bytes()[:starts[9]])  # the index still declares 30 frames
+    summary, msgs = run(cut, tmp_path / "ds", min_frames=5)
+    assert summary["imported"] == ["cut"] and store.Store(tmp_path / "ds").record("cut").num_frames == 9
+    assert [m for m in msgs if "declares" in m] == [
+        f"{cut}: only 9 of the 30 frames its container declares could be decoded (truncated file?)"]
+    _, msgs = run(whole, tmp_path / "ds2")
+    assert not [m for m in msgs if "declares" in m]
+
+
+def test_frame_folders_beside_video_files_are_imported_too(tmp_path):
+    vids = tmp_path / "vids"
+    write_frames(vids / "shot", 12, size=64)
+    write_mp4(vids / "a.mp4", 12)
+    summary, _ = run(vids, tmp_path / "ds")
+    assert summary["imported"] == ["a", "shot"]
+    ds = store.Store(tmp_path / "ds")
+    assert ds.meta("shot")["kind"] == "frames" and ds.record("shot").num_frames == 12
+    assert int(ds.read_frame("shot", 11)[0, 0, 0]) == 120
 
 
 def test_unrecognised_source_names_it(tmp_path):
@@ -300,3 +330,69 @@ def test_resume_of_interrupted_clips_writes_only_the_missing_ones(tmp_path):
     assert third["resumed"] == ["long_c000", "long_c001"] and third["imported"] == ["long_c002"]
     assert (store.video_dir(out, "long_c000") / "video.json").stat().st_mtime_ns == kept
     assert len(store.Store(out).videos()) == 3
+
+
+# ---------------------------------------------------------------- one dataset, one kind of video
+
+
+def test_nothing_imported_is_an_error_and_leaves_no_dataset(tmp_path, capsys):
+    short = write_mp4(tmp_path / "short.mp4", 6)
+    out = tmp_path / "ds"
+    assert main(["import", str(short), str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"opa import: error: {short}: nothing imported (6 frames, fewer than min_frames=11); "
+                   f"no dataset written to {out}\n")
+    assert not out.exists()
+
+
+def test_nothing_imported_into_a_dataset_keeps_its_videos(tmp_path):
+    write_frames(tmp_path / "src" / "a", 12)
+    out = tmp_path / "ds"
+    run(tmp_path / "src" / "a", out)
+    manifest = (out / "manifest.json").read_text()
+    short = write_mp4(tmp_path / "short.mp4", 6)
+    with pytest.raises(ValueError, match=f"nothing imported .*; {out} keeps its 1 video"):
+        run(short, out)
+    assert (out / "manifest.json").read_text() == manifest
+    assert [r.name for r in store.Store(out).videos()] == ["a"]
+
+
+def test_import_with_other_settings_is_refused_and_import_yaml_stays_true(tmp_path):
+    write_frames(tmp_path / "src" / "a", 12)
+    write_frames(tmp_path / "src" / "b", 12)
+    out = tmp_path / "ds"
+    run(tmp_path / "src" / "a", out)
+    with pytest.raises(ValueError, match=r"import\.yaml: .* other settings \(every: 1 -> 2\); .*another OUT"):
+        run(tmp_path / "src" / "a", out, every=2)
+    assert opa_config.load(ImportConfig, out / "import.yaml") == ImportConfig()
+    # The same settings add another source; giving the size the frames have is the same setting.
+    summary, _ = run(tmp_path / "src" / "b", out, size=32)
+    assert summary["imported"] == ["b"]
+    assert opa_config.load(ImportConfig, out / "import.yaml") == ImportConfig()
+    m = store.Store(out).manifest
+    assert m["source"] == str(tmp_path / "src" / "a")
+    assert m["sources"] == [str(tmp_path / "src" / "a"), str(tmp_path / "src" / "b")]
+
+
+def test_other_frame_size_or_cvp_release_into_an_import_is_refused(tmp_path):
+    write_frames(tmp_path / "src" / "a", 12)
+    out = tmp_path / "ds"
+    run(tmp_path / "src" / "a", out)
+    with pytest.raises(store.DatasetError, match=f"{out}: holds 1 video.* \\(32x32 frames\\); writing 48x48"):
+        run(tmp_path / "src" / "a", out, size=48)
+    root = cvp_release(tmp_path / "ss", {"v0": "train"}, {"v0": known_centres()})
+    with pytest.raises(store.DatasetError, match=f"{out}: holds 1 video.*opa import .*CVP release .*delete"):
+        run(root, out, size=32)
+    assert [r.name for r in store.Store(out).videos()] == ["a"]
+
+
+def test_cli_prints_one_summary_and_inspect_counts_only_label_files(tmp_path, capsys):
+    write_frames(tmp_path / "src" / "a", 12)
+    out = tmp_path / "ds"
+    assert main(["import", str(tmp_path / "src"), str(out)]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if "imported" in line]
+    assert lines == [f"{out}: imported 1 video(s), 0 already done, 0 skipped; dataset: train 1, val 0, test 0"]
+    (out / "labels").mkdir()
+    for name in ("pseudo_train.json", "quality_train.json", "pseudo_val.json"):
+        (out / "labels" / name).write_text("{}")
+    assert summarize(out)["pseudo_labels"] == ["pseudo_train.json", "pseudo_val.json"]

@@ -141,6 +141,36 @@ def test_resume_with_other_settings_is_refused(tmp_path):
         simulate(SimConfig(**{**TINY, "videos": 1, "size": 96}), tmp_path, log=_quiet)
 
 
+def test_simulated_and_imported_videos_never_mix(tmp_path, capsys):
+    from opa.io import write_image
+
+    shot = tmp_path / "shot"
+    for t in range(12):
+        write_image(shot / f"{t:02d}.png", np.full((32, 32, 3), 10 * t, np.uint8))
+    sim_dir = tmp_path / "sim"
+    simulate(SimConfig(**{**TINY, "videos": 1}), sim_dir, log=_quiet)
+    before = _tree_bytes(sim_dir), (sim_dir / "manifest.json").read_text()
+    assert main(["import", str(shot), str(sim_dir)]) == 2
+    assert capsys.readouterr().err == (
+        f"opa import: error: {sim_dir}: holds 1 video(s) made by opa simulate (64x64 frames); opa import would "
+        f"mix imported videos into it: choose another OUT or delete {sim_dir}\n")
+    # A folder simulated before the manifest named its producer is recognised by its videos.
+    manifest = json.loads(before[1])
+    del manifest["producer"]
+    (sim_dir / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["import", str(shot), str(sim_dir)]) == 2
+    assert "made by opa simulate" in capsys.readouterr().err
+    assert _tree_bytes(sim_dir) == before[0] and not (sim_dir / "import.yaml").exists()
+
+    imported = tmp_path / "imported"
+    assert main(["import", str(shot), str(imported)]) == 0
+    settings = [f"{k}={v}" for k, v in {**TINY, "videos": 1, "size": 48}.items()]
+    assert main(["simulate", str(imported), *settings]) == 2
+    assert f"{imported}: holds 1 video(s) made by opa import (32x32 frames); opa simulate" in capsys.readouterr().err
+    assert Store(imported).manifest["frame_size"] == [32, 32] and len(Store(imported).videos()) == 1
+    assert not (imported / "simulate.yaml").exists()
+
+
 def test_shards_together_make_the_whole_dataset(tmp_path, tiny_sim):
     for i in range(2):
         simulate(SimConfig(**{**TINY, "shard": f"{i}/2"}), tmp_path, log=_quiet)

@@ -6,14 +6,17 @@ video (or per clip of it):
 * a video file (.mp4 .avi .mov .webm .mkv), or a folder searched recursively
   for them, decoded with PyAV one frame at a time;
 * a folder of frame images (.png .jpg .jpeg .bmp, natural order), or a folder
-  whose subfolders each hold frame images (one video per subfolder);
+  whose subfolders each hold frame images (one video per subfolder); beside
+  video files, every folder of frame images is a video too;
 * the ShapeStacks release in the CVP/OPA layout (``frc_35/<video>/rgb-cam_1-NN.jpg``
   with ``cam_1.npy`` object centres and ``splits/<name>/{train,eval,test}.txt``),
   whose centres become CVP's fixed square boxes as ground truth.
 
 Every video is written atomically by ``store.write_video``, so an interrupted
 import resumes by skipping the finished folders without reading their source.
-A source that cannot be read is reported and skipped; it never stops the rest.
+A source that cannot be read is reported and skipped; it never stops the rest,
+but an import that adds nothing is an error. ``import.yaml`` holds the settings
+the dataset's videos were made with; a later import into it must use the same.
 """
 from __future__ import annotations
 
@@ -26,7 +29,6 @@ from typing import Any, Callable, Iterable, Iterator
 import av
 import cv2
 import numpy as np
-import yaml
 from tqdm import tqdm
 
 from opa import config as opa_config
@@ -144,29 +146,32 @@ def _cvp_layout(src: Path) -> tuple[Path, Path] | None:
     return None
 
 
-def detect(src: Path) -> tuple[str, list[Path], Path | None]:
-    """What SRC holds: (kind, source paths, CVP splits folder or None).
+def detect(src: Path) -> tuple[list[tuple[str, Path]], Path | None]:
+    """What SRC holds: ([(kind, source path)...], CVP splits folder or None).
 
-    kind is "video-file" (paths are video files), "frames" (paths are frame
-    folders) or "cvp" (paths are CVP video folders).
+    kind is "video-file" (a video file), "frames" (a folder of frame images)
+    or "cvp" (a CVP video folder). Where SRC holds video files, every folder
+    under it that holds frame images is a video as well.
     """
     if not src.exists():
         raise FileNotFoundError(f"{src}: no such file or folder")
     if src.is_file():
         if src.suffix.lower() in VIDEO_EXTS:
-            return "video-file", [src], None
+            return [("video-file", src)], None
         raise ValueError(f"{src}: not a video file (expected one of {', '.join(sorted(VIDEO_EXTS))})")
     cvp = _cvp_layout(src)
     if cvp is not None:
-        return "cvp", _cvp_videos(cvp[0]), cvp[1]
+        return [("cvp", p) for p in _cvp_videos(cvp[0])], cvp[1]
     videos = _files(src, VIDEO_EXTS, recursive=True)
     if videos:
-        return "video-file", videos, None
+        folders = {p.parent for p in _files(src, IMAGE_EXTS, recursive=True)}
+        items = [("video-file", p) for p in videos] + [("frames", d) for d in folders]
+        return sorted(items, key=lambda item: natural_key(item[1].relative_to(src))), None
     if _files(src, IMAGE_EXTS):
-        return "frames", [src], None
+        return [("frames", src)], None
     folders = [d for d in _subfolders(src) if _files(d, IMAGE_EXTS)]
     if folders:
-        return "frames", folders, None
+        return [("frames", d) for d in folders], None
     raise ValueError(
         f"{src}: found no video files ({', '.join(sorted(VIDEO_EXTS))}), no frame images "
         f"({', '.join(sorted(IMAGE_EXTS))}) in it or its subfolders, and no CVP {CVP_FRAMES}/ layout"
@@ -213,17 +218,26 @@ def read_cvp_splits(folder: Path, log: Log) -> dict[str, str]:
 # ---------------------------------------------------------------- reading frames
 
 
-def _decoded(container: Any, every: int) -> Frames:
-    """Frames of an open PyAV container, decoded one at a time; closes it when done."""
+def _decoded(container: Any, every: int, path: Path, log: Log) -> Frames:
+    """Frames of an open PyAV container, decoded one at a time; closes it when done.
+
+    Says so when fewer frames decode than the container declares (a truncated
+    file whose index survived ends early without any decoding error).
+    """
+    declared = container.streams.video[0].frames  # 0 where the container does not say
+    count = 0
     try:
         for i, frame in enumerate(container.decode(video=0)):
+            count = i + 1
             if i % every == 0:
                 yield i, frame.to_ndarray(format="rgb24")
     finally:
         container.close()
+    if declared and count < declared:
+        log(f"{path}: only {count} of the {declared} frames its container declares could be decoded (truncated file?)")
 
 
-def open_video(path: Path, every: int) -> tuple[float | None, Frames]:
+def open_video(path: Path, every: int, log: Log) -> tuple[float | None, Frames]:
     """(fps, frames) of a video file; raises if PyAV cannot open it or it has no video stream."""
     container = av.open(str(path))
     try:
@@ -233,7 +247,7 @@ def open_video(path: Path, every: int) -> tuple[float | None, Frames]:
         raise ValueError("no video stream") from None
     stream.thread_type = "AUTO"
     fps = float(stream.average_rate) if stream.average_rate else None
-    return fps, _decoded(container, every)
+    return fps, _decoded(container, every, path, log)
 
 
 def read_images(paths: list[Path], every: int) -> Frames:
@@ -417,50 +431,62 @@ def finished_outputs(out: Path, name: str, cfg: ImportConfig) -> tuple[list[str]
     return names, bool(last)
 
 
-def existing_size(out: Path) -> tuple[int, int] | None:
-    """Frame size (height, width) of videos already in ``out``: manifest first, else any finished folder."""
-    manifest = out / "manifest.json"
-    size = read_json(manifest).get("frame_size") if manifest.is_file() else None
-    if size:
-        first = size[0] if isinstance(size[0], list) else size
-        return int(first[0]), int(first[1])
-    for info_path in sorted((out / "videos").glob("*/video.json")):
-        info = read_json(info_path)
-        return int(info["height"]), int(info["width"])
-    return None
-
-
-def _dataset_size(out: Path, cfg: ImportConfig) -> tuple[int, int] | None:
-    """The size every stored frame must have, so one dataset never mixes frame sizes."""
-    existing = existing_size(out)
-    wanted = (cfg.size, cfg.size) if cfg.size is not None else None
-    if existing and wanted and existing != wanted:
-        raise ValueError(
-            f"{out}: already holds {existing[1]}x{existing[0]} frames, but size={cfg.size}; "
-            "use another output folder or the same size"
-        )
-    return wanted or existing
-
-
 # ---------------------------------------------------------------- the importer
 
 
-def _note_changed_config(out: Path, cfg: ImportConfig, log: Log) -> None:
-    """Resumed videos keep the settings they were made with; say so when these differ."""
+def _check_same_settings(out: Path, cfg: ImportConfig) -> None:
+    """Refuse settings other than those the dataset's videos were imported with (``import.yaml``).
+
+    ``size`` is left to ``store.claim``, which compares it with the stored
+    frames (unset: new videos are resized to them).
+    """
     path = out / "import.yaml"
-    try:
-        previous = yaml.safe_load(path.read_text()) if path.is_file() else None
-    except yaml.YAMLError:
-        previous = None
-    if previous is not None and previous != opa_config.to_dict(cfg):
-        log(f"{path}: the previous import used other settings; finished videos are kept as they were made")
+    if not path.is_file():
+        return
+    old, new = opa_config.to_dict(opa_config.load(ImportConfig, path)), opa_config.to_dict(cfg)
+    diff = [k for k in new if k != "size" and old.get(k) != new[k]]
+    if diff:
+        changes = ", ".join(f"{k}: {old.get(k)} -> {new[k]}" for k in diff)
+        raise ValueError(f"{path}: {out} was imported with other settings ({changes}); "
+                         f"import with the same settings, choose another OUT, or delete {out}")
 
 
-def _sources(kind: str, paths: list[Path], splits_dir: Path | None, cfg: ImportConfig,
-             log: Log) -> tuple[list[tuple[str, Path, str]], list[dict[str, str]]]:
-    """(name, path, split) of every source video, plus those skipped for having no split."""
-    if kind == "cvp":
-        assert splits_dir is not None
+def _source_record(out: Path, src: Path) -> dict[str, Any]:
+    """Manifest keys naming what was imported: the first SRC, and every SRC in order."""
+    old = read_json(out / "manifest.json")
+    sources = list(old.get("sources") or ([old["source"]] if old.get("source") else []))
+    if str(src) not in sources:
+        sources.append(str(src))
+    return {"source": sources[0], "sources": sources}
+
+
+def _nothing_imported(src: Path, out: Path, summary: dict[str, list], before: store.Holding, existed: bool) -> None:
+    """Raise for an import that added no video; what it started in a folder without videos is removed."""
+    skipped = summary["skipped"]
+    if len(skipped) == 1:
+        one = skipped[0]
+        why = one["reason"] if one["source"] == str(src) else f"{one['source']}: {one['reason']}"
+    else:
+        why = f"all {len(skipped)} sources skipped, each named above"
+    if before.videos:
+        where = f"{out} keeps its {before.videos} video(s)"
+    else:
+        for name in ("manifest.json", "import.yaml"):
+            (out / name).unlink(missing_ok=True)
+        for folder in [out / "videos"] + ([] if existed else [out]):
+            try:
+                folder.rmdir()  # only when empty: nothing else is ever deleted
+            except OSError:
+                pass
+        where = f"no dataset written to {out}"
+    raise ValueError(f"{src}: nothing imported ({why}); {where}")
+
+
+def _sources(items: list[tuple[str, Path]], splits_dir: Path | None, cfg: ImportConfig,
+             log: Log) -> tuple[list[tuple[str, str, Path, str]], list[dict[str, str]]]:
+    """(name, kind, path, split) of every source video, plus those skipped for having no split."""
+    paths = [p for _, p in items]
+    if splits_dir is not None:
         folder = _cvp_split_dir(splits_dir, cfg.cvp_split)
         split_of = read_cvp_splits(folder, log)
         listed = [p for p in paths if p.name in split_of]
@@ -471,16 +497,16 @@ def _sources(kind: str, paths: list[Path], splits_dir: Path | None, cfg: ImportC
                 log(f"{p}: skipped, {reason}")
                 skipped.append({"source": str(p), "reason": reason})
         names = unique_names(p.name for p in listed)
-        return [(n, p, split_of[p.name]) for n, p in zip(names, listed)], skipped
-    stems = [p.stem if kind == "video-file" else p.resolve().name for p in paths]
-    splits = store.assign_splits(len(paths), store.parse_splits(cfg.splits), cfg.seed)
-    return list(zip(unique_names(stems), paths, splits)), []
+        return [(n, "cvp", p, split_of[p.name]) for n, p in zip(names, listed)], skipped
+    stems = [p.stem if kind == "video-file" else p.resolve().name for kind, p in items]
+    splits = store.assign_splits(len(items), store.parse_splits(cfg.splits), cfg.seed)
+    return [(n, kind, p, split) for n, (kind, p), split in zip(unique_names(stems), items, splits)], []
 
 
 def _open_source(kind: str, path: Path, cfg: ImportConfig, log: Log) -> tuple[float | None, Frames, np.ndarray | None]:
     """(fps, frames, CVP centres or None) of one source video."""
     if kind == "video-file":
-        fps, frames = open_video(path, cfg.every)
+        fps, frames = open_video(path, cfg.every, log)
         return fps, frames, None
     if kind == "frames":
         return None, read_images(_files(path, IMAGE_EXTS), cfg.every), None
@@ -492,38 +518,44 @@ def import_source(src: str | Path, out: str | Path, cfg: ImportConfig, log: Log 
     """Import SRC (video file(s), frame folder(s) or the CVP release) into the dataset at OUT.
 
     Returns {"imported": [names], "skipped": [{"source", "reason"}], "resumed": [names]}.
+    Raises ValueError when OUT holds other videos or was imported with other
+    settings, and when nothing was imported (a new dataset is then not left behind).
     """
     check_config(cfg)
     src, out = Path(src), Path(out)
-    kind, paths, splits_dir = detect(src)
-    out.mkdir(parents=True, exist_ok=True)
+    items, splits_dir = detect(src)
+    sources, skipped = _sources(items, splits_dir, cfg, log)
+    existed = out.exists()
+    wanted = (cfg.size, cfg.size) if cfg.size is not None else None
+    before = store.claim(out, "import" if splits_dir is None else "cvp", wanted)
+    _check_same_settings(out, cfg)
+    if not (out / "import.yaml").is_file():  # written once: it stays true to every video kept
+        opa_config.save(cfg, out / "import.yaml")
     stale = store.clean_partial(out)
     if stale:
         log(f"{out / 'videos'}: removed {stale} unfinished video folder(s) of an interrupted run")
-    dataset = {"size": _dataset_size(out, cfg)}
-    _note_changed_config(out, cfg, log)
-    sources, skipped = _sources(kind, paths, splits_dir, cfg, log)
+    dataset = {"size": before.sizes[0] if before.sizes else wanted}
     summary: dict[str, list] = {"imported": [], "skipped": skipped, "resumed": []}
-    for name, path, split in tqdm(sources, desc="import", unit="video", disable=None):
-        done, finished = finished_outputs(out, name, cfg)
-        summary["resumed"].extend(done)
-        if finished:
-            continue
-        try:
-            fps, frames, centres = _open_source(kind, path, cfg, log)
-            meta = {"split": split, "source": str(path), "fps": fps, "kind": kind, "every": cfg.every}
-            if kind == "cvp":
-                meta["source_name"] = path.name
-            if cfg.clip_length is None:
-                import_whole(out, name, frames, meta, centres, cfg, dataset, log, summary)
-            else:
-                import_clips(out, name, frames, meta, centres, cfg, dataset, log, summary, len(done))
-        except Exception as err:  # one unreadable source must not stop the others
-            _skip(summary, str(path), f"could not be read ({type(err).__name__}: {err})", log)
-    manifest = store.write_manifest(out, source=str(src))
-    opa_config.save(cfg, out / "import.yaml")
-    log(
-        f"{out}: imported {len(summary['imported'])}, resumed {len(summary['resumed'])}, "
-        f"skipped {len(summary['skipped'])}; dataset has {len(manifest['videos'])} videos {manifest['splits']}"
-    )
+    try:
+        for name, kind, path, split in tqdm(sources, desc="import", unit="video", disable=None):
+            done, finished = finished_outputs(out, name, cfg)
+            summary["resumed"].extend(done)
+            if finished:
+                continue
+            try:
+                fps, frames, centres = _open_source(kind, path, cfg, log)
+                meta = {"split": split, "source": str(path), "fps": fps, "kind": kind, "every": cfg.every}
+                if kind == "cvp":
+                    meta["source_name"] = path.name
+                if cfg.clip_length is None:
+                    import_whole(out, name, frames, meta, centres, cfg, dataset, log, summary)
+                else:
+                    import_clips(out, name, frames, meta, centres, cfg, dataset, log, summary, len(done))
+            except Exception as err:  # one unreadable source must not stop the others
+                _skip(summary, str(path), f"could not be read ({type(err).__name__}: {err})", log)
+    finally:
+        added = bool(summary["imported"] or summary["resumed"])
+        store.write_manifest(out, **(_source_record(out, src) if added else {}))
+    if not added:
+        _nothing_imported(src, out, summary, before, existed)
     return summary

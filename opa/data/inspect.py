@@ -28,11 +28,13 @@ def summarize(root: str | Path) -> dict[str, Any]:
             ),
         }
     labels = st.labels_dir()
-    pseudo = sorted(p.name for p in labels.glob("*.json")) if labels.is_dir() else []
+    pseudo = [f"pseudo_{s}.json" for s in SPLITS if (labels / f"pseudo_{s}.json").is_file()]
     frame_sizes = sorted({(r.height, r.width) for r in st.records})
     return {
         "root": str(st.root),
         "source": st.manifest.get("source"),
+        "sources": st.manifest.get("sources", []),
+        "producer": st.manifest.get("producer"),
         "videos": len(st.records),
         "frames": sum(r.num_frames for r in st.records),
         "frame_size": [list(s) for s in frame_sizes],
@@ -47,7 +49,7 @@ def format_summary(s: dict[str, Any]) -> str:
     sizes = ", ".join(f"{w}x{h}" for h, w in s["frame_size"]) or "-"
     fpv = s["frames_per_video"]
     lines = [
-        f"dataset      {s['root']}  (source: {s['source']})",
+        f"dataset      {s['root']}  (source: {', '.join(s['sources']) or s['source']})",
         f"videos       {s['videos']}  frames {s['frames']}  frame size {sizes}  "
         f"frames/video {fpv[0] if len(fpv) == 1 else (f'{fpv[0]}-{fpv[-1]}' if fpv else '-')}",
         f"annotations  ground truth: {'yes' if s['ground_truth'] else 'no'}; "

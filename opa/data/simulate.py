@@ -564,6 +564,7 @@ def simulate(cfg: SimConfig, out: str | Path, log=print) -> dict[str, Any]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_same_run(out, cfg)
+    store.claim(out, "simulate", (cfg.size, cfg.size))
     config_lib.save(cfg, out / "simulate.yaml")
     removed = store.clean_partial(out)
     if removed:

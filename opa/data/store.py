@@ -3,7 +3,7 @@
 ::
 
     ROOT/
-      manifest.json              # index of complete videos: name, split, frames, size, gt
+      manifest.json              # what made it (producer, frame size), index of complete videos
       <stage>.yaml               # resolved config of each run that wrote here
       videos/<name>/
         video.json               # per-video metadata (source, seed, fps, size, split)
@@ -15,6 +15,10 @@ A video folder is written under a temporary name and renamed into place when
 complete, so a folder with ``video.json`` is a finished video and an
 interrupted job resumes by skipping those. ``manifest.json`` is rebuilt from
 the folders, so shards of one job written by separate processes agree.
+
+One folder holds the videos of one producer at one frame size: ``claim``
+records both in ``manifest.json`` before the first video is written and
+refuses a run that would mix in another producer's videos or other frame sizes.
 
 Ground truth (``gt.json``)::
 
@@ -46,6 +50,12 @@ FORMAT = "opa-dataset"
 VERSION = 1
 SPLITS = ("train", "val", "test")
 FRAME_PATTERN = "{:05d}.png"
+# What can make a dataset folder: (the command, what its videos are).
+PRODUCERS = {
+    "simulate": ("opa simulate", "simulated videos"),
+    "import": ("opa import", "imported videos"),
+    "cvp": ("opa import of a CVP release", "CVP-layout videos"),
+}
 
 
 class DatasetError(ValueError):
@@ -180,29 +190,115 @@ def clean_partial(root: Path) -> int:
     return len(stale)
 
 
+def _complete_videos(root: Path) -> list[dict[str, Any]]:
+    """``video.json`` of every complete video folder under ``root``, by name."""
+    vids = Path(root) / "videos"
+    return [read_json(d / "video.json") for d in (sorted(vids.iterdir()) if vids.is_dir() else [])
+            if not d.name.startswith(".") and (d / "video.json").is_file()]
+
+
 def write_manifest(root: Path, **extra: Any) -> dict[str, Any]:
-    """Rebuild ``manifest.json`` from the complete video folders under ``root``."""
+    """Rebuild ``manifest.json`` from the complete video folders under ``root``.
+
+    Keys of the old manifest (``producer``, ``source``...) are kept unless
+    ``extra`` replaces them; ``frame_size`` comes from the videos, or while
+    there are none from ``extra`` or the old manifest (what ``claim`` recorded).
+    """
     root = Path(root)
     old = read_json(root / "manifest.json") if (root / "manifest.json").is_file() else {}
-    videos = []
-    vids = root / "videos"
-    for d in sorted(vids.iterdir()) if vids.is_dir() else []:
-        if d.name.startswith(".") or not (d / "video.json").is_file():
-            continue
-        info = read_json(d / "video.json")
-        videos.append({k: info.get(k) for k in ("name", "split", "num_frames", "height", "width", "has_gt", "num_objects")})
+    keys = ("name", "split", "num_frames", "height", "width", "has_gt", "num_objects")
+    videos = [{k: info.get(k) for k in keys} for info in _complete_videos(root)]
     sizes = sorted({(v["height"], v["width"]) for v in videos})
+    if not sizes:
+        frame_size = extra.get("frame_size", old.get("frame_size"))
+    else:
+        frame_size = list(sizes[0]) if len(sizes) == 1 else [list(s) for s in sizes]
     manifest = {
         "format": FORMAT,
         "version": VERSION,
         **{k: v for k, v in old.items() if k not in ("format", "version", "videos", "splits", "frame_size")},
         **extra,
-        "frame_size": list(sizes[0]) if len(sizes) == 1 else [list(s) for s in sizes],
+        "frame_size": frame_size,
         "splits": {s: sum(v["split"] == s for v in videos) for s in SPLITS},
         "videos": videos,
     }
     atomic_write_json(root / "manifest.json", manifest)
     return manifest
+
+
+@dataclass(frozen=True)
+class Holding:
+    """What a dataset folder holds: who made it, its frame sizes (height, width), its complete videos."""
+
+    producer: str | None  # a key of PRODUCERS; None for a new or empty folder
+    sizes: tuple[tuple[int, int], ...]
+    videos: int
+    recorded: bool  # manifest.json names the producer (folders made before it did are recognised by their files)
+
+
+def _producer_of(info: dict[str, Any]) -> str:
+    """The producer of one video, from its ``video.json`` (for folders made before manifests named it)."""
+    kind = info.get("kind")
+    return "simulate" if kind == "simulated" else "cvp" if kind == "cvp" else "import"
+
+
+def holding(root: str | Path) -> Holding:
+    """What ``root`` holds, from its manifest and video folders."""
+    root = Path(root)
+    path = root / "manifest.json"
+    try:
+        manifest = read_json(path) if path.is_file() else {}
+    except ValueError as err:
+        raise DatasetError(str(err)) from err
+    infos = _complete_videos(root)
+    sizes = {(int(i["height"]), int(i["width"])) for i in infos}
+    if not sizes and manifest.get("frame_size"):
+        sizes = {(int(manifest["frame_size"][0]), int(manifest["frame_size"][1]))}
+    producer = manifest.get("producer")
+    if producer is None:
+        made = sorted({_producer_of(i) for i in infos})
+        configs = [p for p, f in (("simulate", "simulate.yaml"), ("import", "import.yaml")) if (root / f).is_file()]
+        found = made or configs
+        producer = found[0] if len(found) == 1 else ("+".join(found) if found else None)
+    return Holding(producer, tuple(sorted(sizes)), len(infos), "producer" in manifest)
+
+
+def _what(producer: str) -> str:
+    """The command(s) behind a producer key ("import+simulate" for a folder mixed before producers were recorded)."""
+    return " and ".join(PRODUCERS[p][0] if p in PRODUCERS else p for p in producer.split("+"))
+
+
+def _sizes_text(sizes: Sequence[tuple[int, int]]) -> str:
+    return ", ".join(f"{w}x{h}" for h, w in sizes)
+
+
+def claim(root: str | Path, producer: str, size: tuple[int, int] | None = None) -> Holding:
+    """Make ``root`` a dataset of ``producer`` with (height, width) ``size`` frames, or refuse to mix.
+
+    ``size`` None means the first frame written will fix it. A new folder is
+    recorded in ``manifest.json`` before any video is written, so an
+    interrupted run is recognised too. Raises ``DatasetError`` (one line: the
+    folder, what it holds, how to proceed) when ``root`` holds another
+    producer's videos or frames of another size. Returns what it held before.
+    """
+    root = Path(root)
+    held = holding(root)
+    holds = f"{root}: holds {held.videos} video(s) made by {_what(held.producer or producer)}"
+    if held.sizes:
+        holds += f" ({_sizes_text(held.sizes)} frames)"
+    if held.producer is not None and held.producer != producer:
+        raise DatasetError(f"{holds}; {_what(producer)} would mix {PRODUCERS[producer][1]} into it: "
+                           f"choose another OUT or delete {root}")
+    if len(held.sizes) > 1:
+        raise DatasetError(f"{holds}, already mixed; choose another OUT or delete {root}")
+    if size is not None and held.sizes and held.sizes[0] != tuple(size):
+        raise DatasetError(f"{holds}; writing {_sizes_text([tuple(size)])} frames would mix sizes: "
+                           f"choose another OUT, the same frame size, or delete {root}")
+    if not held.recorded:
+        root.mkdir(parents=True, exist_ok=True)
+        fixed = held.sizes[0] if held.sizes else size
+        write_manifest(root, producer=producer, frame_size=list(fixed) if fixed else None)
+    return held
 
 
 # ---------------------------------------------------------------- reading

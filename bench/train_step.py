@@ -1,11 +1,12 @@
-"""Clips per second of an OPA training step, and how a step's time splits among its parts.
+"""Steps per second of stage 1 (D and G on cached segmenter outputs) beside the joint step, one run.
 
-    python bench/train_step.py [--config configs/cpu.yaml] [--steps 3] [--batch 4]
+    python bench/train_step.py [--config configs/cpu.yaml] [--steps 3] [--stage1-steps 20] [--batch 4]
 
-Random clips at the config's resolution, random-init weights. The split times
-the forward pass of each part (segmenter on the input frame with its losses,
-segmenter on the future frames, dynamics, generator) with the backward pass
-reported as a whole.
+Random clips at the config's resolution, random-init weights. The joint step is the
+paper's (Mask R-CNN forward and backward on the input frame with L_seg, forward on the
+future frames, D, G); its time is split among those parts, the backward pass reported
+as a whole. The stage-1 step reads the same objects from memory, as the cache serves
+them (features in float16), and updates D and G only.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import torch
 
 from opa import config as config_lib
 from opa.model import OPA
+from opa.training.cache import find_objects
 from opa.training.train import TrainConfig
 
 
@@ -33,31 +35,50 @@ def _timed(store: dict[str, float], name: str, fn):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="configs/cpu.yaml")
-    ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--batch", type=int, default=None)
+    ap.add_argument("--steps", type=int, default=3, help="joint steps timed")
+    ap.add_argument("--stage1-steps", type=int, default=20, help="stage-1 steps timed")
+    ap.add_argument("--batch", type=int, default=None, help="clips per step (default: the config's, for both)")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     cfg = config_lib.load(TrainConfig, args.config, args.overrides)
     size = cfg.model.segmenter.image_size
     batch = args.batch or cfg.batch_size
+    batch1 = args.batch or cfg.staged.batch_size or cfg.batch_size
     t_len = cfg.clips.length
     torch.manual_seed(0)
     model = OPA(cfg.model)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     frames = torch.rand(batch, t_len, 3, size, size)
     box = torch.tensor([[size * 0.3, size * 0.3, size * 0.5, size * 0.6]])
     mask = torch.zeros(1, size, size, dtype=torch.uint8)
     mask[0, int(size * 0.3):int(size * 0.6), int(size * 0.3):int(size * 0.5)] = 1
     targets = [[{"boxes": box, "masks": mask} for _ in range(batch)] for _ in range(t_len)]
 
+    # Stage 1: the objects of every clip frame computed once, as the cache does.
+    frames1 = torch.rand(batch1, t_len, 3, size, size)
+    objects = find_objects(model, frames1)
+    opt1 = torch.optim.Adam([*model.dynamics.parameters(), *model.generator.parameters()], lr=1e-4)
+
+    def stage1_step():
+        terms, _ = model.cached_losses(frames1, objects)
+        opt1.zero_grad()
+        terms["L"].backward()
+        opt1.step()
+
+    stage1_step()  # warm-up
+    start = time.perf_counter()
+    for _ in range(args.stage1_steps):
+        stage1_step()
+    stage1 = (time.perf_counter() - start) / args.stage1_steps
+
     times: dict[str, float] = defaultdict(float)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     seg = model.segmenter
     seg.detect_and_losses = _timed(times, "segmenter: input frame + L_seg", seg.detect_and_losses)
-    seg.detect = _timed(times, "segmenter: future frames (targets)", seg.detect)
+    seg.detect_targets = _timed(times, "segmenter: future frames (targets)", seg.detect_targets)
     model.dynamics.forward = _timed(times, "dynamics D", model.dynamics.forward)
     model.generator.forward = _timed(times, "generator G", model.generator.forward)
 
-    def step():
+    def joint_step():
         terms, _ = model.losses(frames, targets)
         t = time.perf_counter()
         opt.zero_grad()
@@ -65,15 +86,20 @@ def main() -> None:
         opt.step()
         times["backward + update"] += time.perf_counter() - t
 
-    step()  # warm-up
+    joint_step()  # warm-up
     times.clear()
     start = time.perf_counter()
     for _ in range(args.steps):
-        step()
+        joint_step()
     total = time.perf_counter() - start
-    print(f"{args.config}: {size} px, batch {batch}, {t_len - 1} predicted steps, "
-          f"{cfg.model.segmenter.backbone} segmenter, {torch.get_num_threads()} threads")
-    print(f"{total / args.steps:.2f} s per step, {batch * args.steps / total:.2f} clips/s")
+    joint = total / args.steps
+    print(f"{args.config}: {size} px, {t_len - 1} predicted steps, {cfg.model.segmenter.backbone} segmenter, "
+          f"{torch.get_num_threads()} threads")
+    print(f"{'':<14}{'batch':>6}{'s/step':>9}{'steps/s':>9}{'clips/s':>9}")
+    print(f"{'stage 1':<14}{batch1:>6}{stage1:>9.3f}{1 / stage1:>9.2f}{batch1 / stage1:>9.1f}")
+    print(f"{'joint':<14}{batch:>6}{joint:>9.3f}{1 / joint:>9.2f}{batch / joint:>9.1f}")
+    print(f"stage 1 takes {joint / stage1:.1f} x the joint step's steps/s ({joint * batch1 / (stage1 * batch):.1f} x its clips/s)")
+    print("joint step:")
     for name, t in sorted(times.items(), key=lambda kv: -kv[1]):
         print(f"  {name:<38} {t / args.steps:6.2f} s  {100 * t / total:5.1f}%")
     other = total - sum(times.values())

@@ -1,5 +1,9 @@
-# OPA on a 2-core CPU in about 15 minutes of joint training (plus the segmenter's
-# pre-training when no --segmenter is given). 112 px, ResNet-18-FPN from random init.
+# OPA on a 2-core CPU in about 15 minutes of training (plus the segmenter's pre-training
+# when no --segmenter is given). 112 px, ResNet-18-FPN from random init.
+# Staged: the segmenter's outputs on every 2nd frame are cached, D and G take thousands of
+# cheap steps on them (70% of the wall time, the caching included), then joint training.
+schedule: staged
+staged: {share: 0.7, batch_size: 16, epoch_steps: 200}
 model:
   segmenter: {backbone: resnet18, init: none, image_size: 112}
   dynamics: {latent: 64, hidden: 64, layers: 4}

@@ -16,3 +16,5 @@ batch_size: 2
 max_epochs: 1
 log_images: 1
 accelerator: cpu
+# Stage 1 (D and G on cached detections) kept to a couple of steps.
+staged: {epochs: 1, epoch_steps: 2}

@@ -15,7 +15,7 @@ pseudo labels, so the segmenter keeps learning during joint training.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -51,6 +51,10 @@ class ModelConfig:
         "nearest", "nearest: each entity takes the nearest detection (the authors'); hungarian: one-to-one")
     gate: float | None = option(0.25, "hungarian: leave pairs farther apart than this (image fraction) unmatched")
     freeze_segmenter: bool = option(False, "keep the segmenter fixed in joint training (off: it trains, as the paper)")
+    copy_from: Literal["previous", "input"] = option(
+        "previous", "the frame G copies background and object pixels from at each step: previous = the previous "
+        "predicted frame (Eq. 7 read literally, the paper); input = the last real frame, with the objects' boxes "
+        "and masks in it, so blur does not compound over the rollout")
 
 
 @dataclass
@@ -64,7 +68,28 @@ class Entities:
     scores: torch.Tensor  # (B, N)
 
 
-def _patch_mask(masks28: torch.Tensor, size: int) -> torch.Tensor:
+@dataclass
+class FrameObjects:
+    """The objects of every clip frame as a stage-1 cache stores them, batched (see opa.training.cache).
+
+    Either the segmenter's detections of each frame (``opa``) or the ground-truth objects
+    in a fixed slot per object (``opa-oracle``), with their patches computed once.
+    """
+
+    boxes: torch.Tensor  # (B, T, D, 4) xyxy pixels
+    scores: torch.Tensor  # (B, T, D); for ground truth 1 where the object is visible
+    masks: torch.Tensor  # (B, T, D, P, P) probabilities, at the patch resolution
+    feats: torch.Tensor  # (B, T, D, C, P, P)
+    count: torch.Tensor  # (B, T) slots in use
+
+    def detections(self, t: int) -> list[Detections]:
+        """Clip frame ``t``'s objects as the segmenter's :class:`Detections`, one per clip."""
+        return [Detections(boxes=self.boxes[b, t, :n], scores=self.scores[b, t, :n], masks=self.masks[b, t, :n],
+                           features=self.feats[b, t, :n].float())
+                for b, n in enumerate(self.count[:, t].tolist())]
+
+
+def patch_mask(masks28: torch.Tensor, size: int) -> torch.Tensor:
     """Mask R-CNN's 28 x 28 masks at the patch resolution (the authors resized them to 14)."""
     if masks28.shape[-1] == size:
         return masks28
@@ -89,7 +114,7 @@ def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: 
             continue
         boxes[i, :k] = xyxy_to_cxcywh(d.boxes[order].float(), image_size)
         feats[i, :k] = d.features[order]
-        masks[i, :k] = _patch_mask(d.masks[order], patch)
+        masks[i, :k] = patch_mask(d.masks[order], patch)
         valid[i, :k] = True
         scores[i, :k] = d.scores[order].detach()
     return Entities(boxes, feats, masks, valid, scores)
@@ -108,13 +133,22 @@ def _gt_at(gt: dict[str, torch.Tensor], t: int, n: int, image_size: int, order: 
     vis = gt["visible"][:, t] & gt["valid"]
     if order is None:
         order = largest_visible(gt, t, n)
-    idx = order.clamp(min=0)
-    sel_boxes = torch.gather(boxes, 1, idx[..., None].expand(-1, -1, 4))
-    sel_masks = torch.gather(masks, 1, idx[..., None, None].expand(-1, -1, *masks.shape[-2:]))
-    sel_vis = torch.gather(vis, 1, idx) & (order >= 0)
-    cxcywh = xyxy_to_cxcywh(sel_boxes, image_size)
-    cxcywh = torch.where(sel_vis[..., None], cxcywh, cxcywh.new_tensor([0.5, 0.5, 0.1, 0.1]))
-    return cxcywh, sel_masks, sel_vis, order
+    cxcywh, sel_vis = _slot_boxes(boxes, vis, order, image_size)
+    return cxcywh, _take(masks, order), sel_vis, order
+
+
+def _take(values: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
+    """Rows ``order`` (B, N; -1 reads row 0) of per-object ``values`` (B, O, ...): (B, N, ...)."""
+    return values[torch.arange(values.shape[0], device=values.device)[:, None], order.clamp(min=0)]
+
+
+def _slot_boxes(boxes: torch.Tensor, visible: torch.Tensor, order: torch.Tensor, image_size: int
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Objects ``order`` of (B, O, 4) xyxy ``boxes`` as normalised cxcywh entity boxes, and which are visible;
+    an empty or hidden slot gets a small placeholder box (never drawn: it is not valid)."""
+    vis = _take(visible, order) & (order >= 0)
+    cxcywh = xyxy_to_cxcywh(_take(boxes, order), image_size)
+    return torch.where(vis[..., None], cxcywh, cxcywh.new_tensor([0.5, 0.5, 0.1, 0.1])), vis
 
 
 class OPA(nn.Module):
@@ -160,7 +194,7 @@ class OPA(nn.Module):
         f by the segmenter's RoIAlign at the boxes. Returns them and the chosen objects' indices."""
         n, p = self.cfg.entities, self.cfg.dynamics.patch_size
         boxes, masks, vis, order = _gt_at(gt, t, n, self.image_size, order)
-        b = boxes.shape[0]
+        b, n = order.shape  # a given order may name any number of objects
         xyxy = cxcywh_to_xyxy(boxes, self.image_size)
         feats, _ = self.segmenter.patches(image, list(xyxy))
         feats = feats.view(b, n, *feats.shape[1:])
@@ -168,10 +202,16 @@ class OPA(nn.Module):
         ent = Entities(boxes, feats * vis[..., None, None, None], m * vis[..., None, None], vis, vis.float())
         return ent, order
 
-    def step(self, image: torch.Tensor, state: Entities) -> tuple[Entities, dict[str, Any]]:
-        """One predicted step: D on the entities (Eq. 1), then G (Eq. 3) from the image I^t."""
+    def step(self, image: torch.Tensor, state: Entities, source: Entities | None = None
+             ) -> tuple[Entities, dict[str, Any]]:
+        """One predicted step: D on the entities (Eq. 1), then G (Eq. 3) from the image I^t.
+
+        ``source`` are the entities as they lie in ``image`` (where G takes background and
+        object pixels from); by default ``state`` itself, the paper's I^t and x_seg^t.
+        """
+        source = state if source is None else source
         boxes, feats, masks = self.dynamics(state.boxes, state.feats, state.masks, state.valid)
-        out = self.generator(image, state.boxes, state.masks, boxes, feats, masks, state.valid)
+        out = self.generator(image, source.boxes, source.masks, boxes, feats, masks, state.valid)
         nxt = Entities(boxes, feats, masks, state.valid, state.scores)
         out.update({"boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
                     "feats": feats, "valid": state.valid, "scores": state.scores})
@@ -189,9 +229,25 @@ class OPA(nn.Module):
             state, _ = self.encode_gt(image, gt)
         else:
             state, _ = self.encode(image)
+        return self._roll(image, state, steps)
+
+    def _roll(self, image: torch.Tensor, state: Entities, steps: int,
+              on_step: Callable[[int, Entities, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+        """``steps`` predicted frames from the entities ``state`` of the real frame ``image``.
+
+        ``copy_from`` says what G copies from at each step: the previous prediction and the
+        entities there (the paper), or the real frame and the entities as found in it.
+        ``on_step(k, state, out)`` sees every step (the losses use it).
+        """
+        real, first = image, state
         outs = []
-        for _ in range(steps):
-            state, out = self.step(image, state)
+        for k in range(1, steps + 1):
+            if self.cfg.copy_from == "input":
+                state, out = self.step(real, state, source=first)
+            else:
+                state, out = self.step(image, state)
+            if on_step is not None:
+                on_step(k, state, out)
             image = out["I_hat"]
             outs.append(out)
         return outs
@@ -213,7 +269,7 @@ class OPA(nn.Module):
                 j = idx[ok]
                 t_boxes[i, ok] = det_boxes[j]
                 t_feats[i, ok] = d.features[j].detach()
-                t_masks[i, ok] = _patch_mask(d.masks[j].detach(), p)
+                t_masks[i, ok] = patch_mask(d.masks[j].detach(), p)
                 matched[i, ok] = True
         return {"boxes": t_boxes, "feats": t_feats, "masks": t_masks, "matched": matched}
 
@@ -228,9 +284,11 @@ class OPA(nn.Module):
                gt: dict[str, torch.Tensor] | None = None) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
         """L (Eq. 11) on a batch of clips (B, 1 + K, 3, S, S); ``targets[t]`` are frame t's pseudo labels.
 
-        ``gt`` (the clips' ground truth) is read by the oracle only.
-
-        Returns the loss terms (``L``, ``L_pred``, ``L_con``, ``L_seg`` and parts) and the rollout.
+        The paper's joint step: the segmenter finds the entities of the input frame (and
+        learns from L_seg), and its detections on the real future frames, associated with
+        the predicted entities, are the targets. ``gt`` (the clips' ground truth) is read by
+        the oracle only. Returns the loss terms (``L``, ``L_pred``, ``L_con``, ``L_seg`` and
+        parts) and the rollout.
         """
         lc = self.cfg.loss
         k_steps = frames.shape[1] - 1
@@ -241,53 +299,105 @@ class OPA(nn.Module):
                 raise ValueError("opa-oracle trains on ground-truth boxes and masks; the clips have none")
             state, order = self.encode_gt(frames[:, 0], gt)
             seg = self.segmenter.losses(frames[:, 0], targets[0]) if use_seg else {}
+
+            def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+                return self._oracle_targets(frames[:, k], gt, k, order)
         else:
             state, seg = self.encode(frames[:, 0], targets[0] if use_seg else None)
+            # The real future frames' detections only pick targets: one batched pass, no gradient.
+            future = self.segmenter.detect_targets(frames[:, 1:].flatten(0, 1)) if k_steps else []
+
+            def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+                return self._future_targets([future[i * k_steps + (k - 1)] for i in range(b)], pred)
         seg_terms = [seg] if seg else []
-        # The real future frames' detections only pick targets (no gradient): one batched pass.
-        with torch.no_grad():
-            future = self.segmenter.detect(frames[:, 1:].flatten(0, 1)) if k_steps and not self.oracle else []
-        image = frames[:, 0]
-        l_pred, l_con, l_fg, l_box, l_patch = [], [], [], [], []
-        outs = []
-        for k in range(1, k_steps + 1):
-            state, out = self.step(image, state)
-            real = frames[:, k]
-            if self.oracle:
-                tgt = self._oracle_targets(real, gt, k, order)
-            else:
-                tgt = self._future_targets([future[i * k_steps + (k - 1)] for i in range(b)], state)
-            if use_seg and lc.seg_frames == "all":
-                seg_terms.append(self.segmenter.losses(real, targets[k]))
-            # u: the associated detections' binary masks in the image (Eq. 10).
-            m = tgt["matched"].float()[:, :, None, None, None]
-            pasted = paste(tgt["masks"].flatten(0, 1)[:, None], tgt["boxes"].flatten(0, 1), real.shape[-2:])
-            u = ((pasted.view(*tgt["masks"].shape[:2], 1, *real.shape[-2:]) * m).sum(1) > 0.5).float()
-            fg = F.mse_loss(u * out["I_hat"], u * real)
-            l_fg.append(fg)
-            l_pred.append(F.mse_loss(out["I_hat"], real) + F.mse_loss(out["I_un"], real) + lc.alpha * fg)
-            w = tgt["matched"].float()
-            denom = w.sum().clamp(min=1.0)
-            box_err = ((state.boxes - tgt["boxes"]) ** 2).sum(-1)
-            patch_err = ((state.masks[:, :, None] * state.feats - tgt["masks"][:, :, None] * tgt["feats"]) ** 2
-                         ).mean(dim=(2, 3, 4))
-            l_box.append((box_err * w).sum() / denom)
-            l_patch.append((patch_err * w).sum() / denom)
-            l_con.append(lc.con_box * l_box[-1] + lc.con_patch * l_patch[-1])
-            out["target"] = tgt
-            outs.append(out)
-            image = out["I_hat"]
-        zero = frames.new_zeros(())
-        terms = {
-            "L_pred": torch.stack(l_pred).mean() if l_pred else zero,
-            "L_con": torch.stack(l_con).mean() if l_con else zero,
-            "L_con_box": torch.stack(l_box).mean() if l_box else zero,
-            "L_con_patch": torch.stack(l_patch).mean() if l_patch else zero,
-            "L_fg": torch.stack(l_fg).mean() if l_fg else zero,
-            "L_seg": torch.stack([s["L_seg"] for s in seg_terms]).mean() if seg_terms else zero,
-        }
+        if use_seg and lc.seg_frames == "all":
+            seg_terms += [self.segmenter.losses(frames[:, k], targets[k]) for k in range(1, k_steps + 1)]
+        terms, outs = self.prediction_losses(frames, state, targets_at)
+        terms["L_seg"] = torch.stack([s["L_seg"] for s in seg_terms]).mean() if seg_terms else frames.new_zeros(())
         for name in ("L_cls", "L_box", "L_mask", "L_obj", "L_reg"):
             if seg_terms:
                 terms[name] = torch.stack([s[name] for s in seg_terms]).mean()
-        terms["L"] = terms["L_pred"] + lc.c1 * terms["L_con"] + lc.c2 * terms["L_seg"]
+        terms["L"] = terms["L"] + lc.c2 * terms["L_seg"]
         return terms, outs
+
+    def cached_losses(self, frames: torch.Tensor, objects: FrameObjects
+                      ) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+        """L_pred + c1 L_con (Eqs. 10, 2) from objects found once (stage 1 of the staged schedule).
+
+        The same rollout and targets as :meth:`losses`, with the segmenter's outputs read from
+        the cache instead of computed: entities from frame 0's objects, targets from frame k's
+        (associated by box centroids, or, for the oracle, the same ground-truth object).
+        No Mask R-CNN pass, so only D and G learn.
+        """
+        state, order = self._cached_entities(objects)
+        if self.oracle:
+            def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+                ent = _slots(objects, k, order, self.image_size)
+                return {"boxes": ent.boxes, "feats": ent.feats, "masks": ent.masks, "matched": ent.valid}
+        else:
+            def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+                return self._future_targets(objects.detections(k), pred)
+        return self.prediction_losses(frames, state, targets_at)
+
+    def cached_rollout(self, image: torch.Tensor, objects: FrameObjects, steps: int) -> list[dict[str, Any]]:
+        """:meth:`rollout` with the input frame's objects read from a stage-1 cache."""
+        return self._roll(image, self._cached_entities(objects)[0], steps)
+
+    def _cached_entities(self, objects: FrameObjects) -> tuple[Entities, torch.Tensor | None]:
+        """Entities of cached frame 0 as :meth:`encode` (top N by score) or :meth:`encode_gt` (largest N
+        visible objects, whose slots it also returns) would make them."""
+        if not self.oracle:
+            return select_entities(objects.detections(0), self.cfg.entities, self.image_size,
+                                   self.cfg.dynamics.patch_size), None
+        valid = torch.arange(objects.boxes.shape[2], device=objects.boxes.device)[None] < objects.count[:, :1]
+        order = largest_visible({"boxes": objects.boxes, "visible": objects.scores > 0, "valid": valid},
+                                0, self.cfg.entities)
+        return _slots(objects, 0, order, self.image_size), order
+
+    def prediction_losses(self, frames: torch.Tensor, state: Entities,
+                          targets_at: Callable[[int, Entities], dict[str, torch.Tensor]]
+                          ) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+        """L_pred (Eq. 10) and c1 L_con (Eq. 2) of a rollout from the entities ``state`` of frame 0.
+
+        ``targets_at(k, predicted)`` gives x_seg, p_seg of real frame k for the predicted
+        entities (``boxes``, ``feats``, ``masks``, ``matched``). The foreground term of
+        L_pred is the squared error over the pixels under the targets' masks u, divided by
+        their area (a mean over the whole image would let alpha weigh next to nothing).
+        """
+        lc = self.cfg.loss
+        parts: dict[str, list[torch.Tensor]] = {"L_pred": [], "L_con": [], "L_fg": [], "L_con_box": [],
+                                                "L_con_patch": []}
+
+        def on_step(k: int, pred: Entities, out: dict[str, Any]) -> None:
+            real = frames[:, k]
+            tgt = targets_at(k, pred)
+            # u: the associated objects' binary masks in the image (Eq. 10).
+            m = tgt["matched"].float()[:, :, None, None, None]
+            pasted = paste(tgt["masks"].flatten(0, 1)[:, None], tgt["boxes"].flatten(0, 1), real.shape[-2:])
+            u = ((pasted.view(*tgt["masks"].shape[:2], 1, *real.shape[-2:]) * m).sum(1) > 0.5).float()
+            fg = ((u * (out["I_hat"] - real)) ** 2).sum() / (u.sum() * real.shape[1]).clamp(min=1.0)
+            parts["L_fg"].append(fg)
+            parts["L_pred"].append(F.mse_loss(out["I_hat"], real) + F.mse_loss(out["I_un"], real) + lc.alpha * fg)
+            w = tgt["matched"].float()
+            denom = w.sum().clamp(min=1.0)
+            box_err = ((pred.boxes - tgt["boxes"]) ** 2).sum(-1)
+            patch_err = ((pred.masks[:, :, None] * pred.feats - tgt["masks"][:, :, None] * tgt["feats"]) ** 2
+                         ).mean(dim=(2, 3, 4))
+            parts["L_con_box"].append((box_err * w).sum() / denom)
+            parts["L_con_patch"].append((patch_err * w).sum() / denom)
+            parts["L_con"].append(lc.con_box * parts["L_con_box"][-1] + lc.con_patch * parts["L_con_patch"][-1])
+            out["target"] = tgt
+
+        outs = self._roll(frames[:, 0], state, frames.shape[1] - 1, on_step)
+        zero = frames.new_zeros(())
+        terms = {k: torch.stack(v).mean() if v else zero for k, v in parts.items()}
+        terms["L"] = terms["L_pred"] + lc.c1 * terms["L_con"]
+        return terms, outs
+
+
+def _slots(objects: FrameObjects, t: int, order: torch.Tensor, image_size: int) -> Entities:
+    """Entities from fixed object slots ``order`` (B, N; -1 empty) of cached frame ``t`` (the oracle's)."""
+    boxes, vis = _slot_boxes(objects.boxes[:, t].float(), objects.scores[:, t] > 0, order, image_size)
+    feats = _take(objects.feats[:, t], order).float() * vis[..., None, None, None]
+    masks = _take(objects.masks[:, t], order).float() * vis[..., None, None]
+    return Entities(boxes, feats, masks, vis, vis.float())

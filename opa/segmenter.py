@@ -12,6 +12,7 @@ Public interface (everything else here is private)::
 
     seg = build_segmenter(SegmenterConfig())
     dets = seg.detect(images)                 # list[Detections], one per image, >= 1 each
+    dets = seg.detect_targets(images)         # the same, no gradient, BatchNorm statistics untouched
     f, m = seg.patches(images, boxes)         # p_seg at given boxes (future frames, GT boxes)
     losses = seg.losses(images, targets)      # {"L_cls", "L_box", "L_mask", "L_obj", "L_reg", "L_seg"}
     dets, losses = seg.detect_and_losses(images, targets)   # both from one backbone pass
@@ -191,6 +192,24 @@ class Segmenter(nn.Module):
         enc = self._encode(images)
         proposals, _ = self._propose(enc, with_losses=False)
         return self._detect(enc, proposals)
+
+    @torch.no_grad()
+    def detect_targets(self, images: Tensor | Sequence[Tensor]) -> list[Detections]:
+        """:meth:`detect` for targets only: no gradient, and BatchNorm's running statistics left alone.
+
+        OPA runs this on the real future frames to pick the targets of L_con (Eq. 2) and u
+        (Eq. 10). Under a randomly initialised backbone (trainable BatchNorm) a train-mode
+        pass would fold those frames into the running statistics; here BatchNorm normalises
+        with the statistics it has, as it does at test time.
+        """
+        norms = [m for m in self.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training]
+        for m in norms:
+            m.eval()
+        try:
+            return self.detect(images)
+        finally:
+            for m in norms:
+                m.train()
 
     def patches(self, images: Tensor | Sequence[Tensor], boxes: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
         """``p_seg = (f_seg, m_seg)`` at given boxes: ((N, 256, 14, 14), (N, 28, 28)), differentiable.

@@ -97,7 +97,7 @@ def test_tiny_model_overfits_one_clip(tiny_labels):
     frames, targets = item["frames"][None], [[t] for t in item["targets"]]
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     first = None
-    for step in range(40):
+    for step in range(80):
         terms, _ = model.losses(frames, targets)
         if first is None:
             first = {k: float(v) for k, v in terms.items()}

@@ -56,13 +56,21 @@ def valid_starts(num_frames: int, cfg: ClipConfig) -> list[int]:
     return list(range(0, num_frames - cfg.span + 1))
 
 
+def draw_start(starts: list[int], seed: int, epoch: int, index: int) -> int:
+    """Clip ``index``'s start in ``epoch``: seeded by (seed, epoch, index), so runs and resumed runs repeat."""
+    if len(starts) == 1:
+        return starts[0]
+    rng = np.random.default_rng([seed, epoch, index])
+    return int(starts[rng.integers(len(starts))])
+
+
 def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:
     if frame.shape[:2] == (size, size):
         return frame
     return cv2.resize(frame, (size, size), interpolation=cv2.INTER_LINEAR)
 
 
-def _gt_tensors(gt: dict[str, Any], indices: list[int], height: int, width: int, size: int) -> dict[str, torch.Tensor]:
+def gt_at_frames(gt: dict[str, Any], indices: list[int], height: int, width: int, size: int) -> dict[str, torch.Tensor]:
     """Ground truth of the clip's frames at model resolution, (T, O, ...) per field."""
     sx, sy = size / width, size / height
     scale = np.array([sx, sy, sx, sy], dtype=np.float32)
@@ -136,11 +144,7 @@ class ClipDataset(Dataset):
         return len(self.items)
 
     def start_of(self, i: int) -> int:
-        rec, starts = self.items[i]
-        if len(starts) == 1:
-            return starts[0]
-        rng = np.random.default_rng([self.seed, self.epoch, i])
-        return int(starts[rng.integers(len(starts))])
+        return draw_start(self.items[i][1], self.seed, self.epoch, i)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         rec, _ = self.items[i]
@@ -161,7 +165,7 @@ class ClipDataset(Dataset):
             ]
         if self.with_gt and rec.has_gt:
             gt = self.store.ground_truth(rec.name)
-            item["gt"] = _gt_tensors(gt, indices, rec.height, rec.width, self.cfg.size)
+            item["gt"] = gt_at_frames(gt, indices, rec.height, rec.width, self.cfg.size)
         return item
 
 

@@ -8,6 +8,7 @@ training without code changes.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator, Literal
@@ -24,6 +25,7 @@ from opa.evaluation.prediction import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
 from opa.model import OPA, ModelConfig
 from opa.nofactor import NoFactor, NoFactorConfig
+from opa.training.cache import CacheConfig, CachedClips, build_cache, frame_objects
 from opa.training.pretrain_seg import PretrainSegConfig, label_file, pretrain_segmenter
 from opa.viz import grid, to_uint8
 
@@ -34,7 +36,28 @@ class OptimConfig:
     lr_generator: float = option(1e-3, "Adam learning rate of G (the authors: 1e-3)")
     lr_segmenter: float = option(1e-4, "Adam learning rate of the segmenter in joint training")
     decay: float = option(0.99, "learning rates multiply by this each epoch (the authors: 0.99)")
-    grad_clip: float = option(10.0, "gradient norm clip; 0 turns it off")
+    grad_clip: float = option(
+        10.0, "gradient norm clip, applied to each parameter group (D, G, segmenter) on its own: one norm over "
+        "all would let the segmenter's gradients, hundreds of times D's and G's, shrink theirs; 0 turns it off")
+
+
+@dataclass
+class StagedConfig:
+    """The staged schedule: stage 1 trains D and G on the segmenter's outputs computed once, stage 2 is joint."""
+
+    share: float = option(0.7, "share of max_minutes (or of max_steps) that stage 1 takes, cache building "
+                               "included; stage 2 (the paper's joint training) gets the rest")
+    epochs: int = option(2, "stage-1 epochs when neither max_minutes nor max_steps bounds the run")
+    epoch_steps: int = option(200, "steps in a stage-1 epoch (validation, checkpoint and learning-rate decay "
+                                   "happen once an epoch)")
+    batch_size: int | None = option(None, "clips per stage-1 step (unset: batch_size)")
+    cache: CacheConfig = field(default_factory=CacheConfig)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.share <= 1.0:
+            raise ValueError(f"staged.share must be in [0, 1], got {self.share}")
+        if self.epoch_steps < 1:
+            raise ValueError(f"staged.epoch_steps must be positive, got {self.epoch_steps}")
 
 
 METHODS = ("opa", "opa-oracle", "nofactor", "nofactor-gt")
@@ -45,6 +68,10 @@ class TrainConfig:
     method: Literal["opa", "opa-oracle", "nofactor", "nofactor-gt"] = option(
         "opa", "what is trained: OPA, OPA on ground-truth objects (the upper bound needing annotations), "
         "the no-factor baseline, or no-factor given the input frame's ground-truth boxes")
+    schedule: Literal["staged", "joint"] = option(
+        "staged", "staged: D and G first learn on the segmenter's cached outputs (thousands of cheap steps), then "
+        "joint training (staged.*); joint: the paper's schedule, every step through Mask R-CNN")
+    staged: StagedConfig = field(default_factory=StagedConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     nofactor: NoFactorConfig = field(default_factory=NoFactorConfig)
     clips: ClipConfig = field(default_factory=lambda: ClipConfig(starts="random"))
@@ -75,21 +102,27 @@ class EpochSampler(Sampler[int]):
     """A shuffle fixed by (seed, epoch), so a resumed run sees the same order as an uninterrupted one.
 
     Lightning calls ``set_epoch`` each epoch; the dataset's random clip starts follow it too.
+    ``length`` (default: the dataset's) makes an epoch that many clips, from as many
+    shuffles in a row as it takes (stage 1's epochs of ``epoch_steps`` steps).
     """
 
-    def __init__(self, dataset: ClipDataset, seed: int):
+    def __init__(self, dataset: ClipDataset | CachedClips, seed: int, length: int | None = None):
         self.dataset, self.seed, self.epoch = dataset, seed, 0
+        self.length = length or len(dataset)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
         self.dataset.set_epoch(epoch)
 
     def __len__(self) -> int:
-        return len(self.dataset)
+        return self.length
 
     def __iter__(self) -> Iterator[int]:
         g = torch.Generator().manual_seed(self.seed * 100003 + self.epoch)
-        return iter(torch.randperm(len(self.dataset), generator=g).tolist())
+        order: list[int] = []
+        while len(order) < self.length:
+            order += torch.randperm(len(self.dataset), generator=g).tolist()
+        return iter(order[: self.length])
 
 
 def uses_segmenter(cfg: TrainConfig) -> bool:
@@ -113,22 +146,76 @@ def build_model(cfg: TrainConfig, load_init: bool = True) -> OPA | NoFactor:
 
 
 class OPAModule(L.LightningModule):
+    """Lightning's view of a model: the loss of a step, validation, optimiser, and the staged schedule.
+
+    Under ``schedule: staged`` the run starts in stage 1 (``stage == 1``): batches come from
+    the detection cache and only D and G learn (:meth:`OPA.cached_losses`). At the first
+    epoch boundary past stage 1's budget it moves to stage 2, the paper's joint step on
+    real clips (:meth:`OPA.losses`). Both stages share one trainer, so steps, logs,
+    checkpoints and ``--resume`` run across the switch; the stage is saved in checkpoints.
+    """
+
     def __init__(self, cfg: TrainConfig, load_init: bool = True):
         super().__init__()
         self.cfg = cfg
         self.save_hyperparameters({"config": config_lib.to_dict(cfg)})
         self.model = build_model(cfg, load_init)
         self.image_dir: Path | None = None
+        self.stage = 1 if is_staged(cfg) else 2
+        self.stage2_epoch: int | None = None if self.stage == 1 else 0  # the epoch stage 2 began
+        # (train, val) loaders per stage, set by train(); stage 1's read the cache.
+        self.loaders: dict[int, tuple[DataLoader, DataLoader | None]] = {}
+        self.stage1_seconds: float | None = None  # stage 1's training-time budget, when max_minutes is set
+        self.log_fn: Any = print
         self._val: dict[str, list[torch.Tensor]] = {}
         self._val_pics: list[np.ndarray] = []
+
+    # ---- the schedule ------------------------------------------------------------------
+
+    def _stage1_over(self) -> bool:
+        """Stage 1's budget is spent: its share of the wall time, of the steps, or its epochs."""
+        cfg = self.cfg
+        timer = next((c for c in self.trainer.callbacks if isinstance(c, L.pytorch.callbacks.Timer)), None)
+        if self.stage1_seconds is not None and timer is not None:
+            return timer.time_elapsed("train") >= self.stage1_seconds
+        if cfg.max_steps > 0:
+            return self.global_step >= cfg.staged.share * cfg.max_steps
+        return self.current_epoch >= cfg.staged.epochs
+
+    def train_dataloader(self) -> DataLoader:
+        # Lightning asks for it at every epoch (reload_dataloaders_every_n_epochs=1): the stage switch point.
+        if self.stage == 1 and self._stage1_over():
+            self.stage, self.stage2_epoch = 2, self.current_epoch
+            self.log_fn(f"stage 2 (joint training) from step {self.global_step}, epoch {self.current_epoch}")
+        return self.loaders[self.stage][0]
+
+    def val_dataloader(self) -> DataLoader | list:
+        return self.loaders[self.stage][1] or []
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["opa_stage"] = {"stage": self.stage, "stage2_epoch": self.stage2_epoch}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        state = checkpoint.get("opa_stage", {"stage": 2, "stage2_epoch": 0})
+        self.stage, self.stage2_epoch = state["stage"], state["stage2_epoch"]
 
     def on_train_epoch_start(self) -> None:
         # Mask R-CNN samples anchors and RoIs from the global RNG; seeding it from
         # (seed, epoch) makes a resumed run repeat an uninterrupted one exactly.
         torch.manual_seed(self.cfg.seed * 100003 + self.current_epoch)
 
+    def on_train_epoch_end(self) -> None:
+        # max_epochs counts stage 2's epochs; stage 1 is bounded by its own budget.
+        if self.stage2_epoch is not None and self.current_epoch + 1 - self.stage2_epoch >= self.cfg.max_epochs:
+            self.trainer.should_stop = True
+
+    # ---- steps ---------------------------------------------------------------------------
+
     def training_step(self, batch, batch_idx):
-        terms, _ = self.model.losses(batch["frames"], batch.get("targets"), batch.get("gt"))
+        if "feats" in batch:  # stage 1: the cache's objects
+            terms, _ = self.model.cached_losses(batch["frames"], frame_objects(batch))
+        else:
+            terms, _ = self.model.losses(batch["frames"], batch.get("targets"), batch.get("gt"))
         bad = [k for k, v in terms.items() if not torch.isfinite(v)]
         if bad:
             # Stop before the optimiser step: the last checkpoint stays the last good one.
@@ -138,6 +225,7 @@ class OPAModule(L.LightningModule):
         bs = batch["frames"].shape[0]
         for k, v in terms.items():
             self.log(f"train/{k}", v, prog_bar=k in ("L", "L_pred"), batch_size=bs, sync_dist=False)
+        self.log("train/stage", float(self.stage), batch_size=bs)
         return terms["L"]
 
     def on_validation_epoch_start(self) -> None:
@@ -147,7 +235,10 @@ class OPAModule(L.LightningModule):
     def validation_step(self, batch, batch_idx):
         frames = batch["frames"]
         steps = frames.shape[1] - 1
-        outs = self.model.rollout(frames[:, 0], steps, batch.get("gt"))
+        if "feats" in batch:
+            outs = self.model.cached_rollout(frames[:, 0], frame_objects(batch), steps)
+        else:
+            outs = self.model.rollout(frames[:, 0], steps, batch.get("gt"))
         pred = torch.stack([o["I_hat"] for o in outs], 1)
         truth = frames[:, 1:]
         mse = mse_per_step(pred, truth)
@@ -182,20 +273,37 @@ class OPAModule(L.LightningModule):
     def configure_optimizers(self):
         oc = self.cfg.optim
         if not isinstance(self.model, OPA):
-            opt = torch.optim.Adam(self.model.parameters(), lr=oc.lr_dynamics)
-            sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=oc.decay)
-            return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
-        groups = [
-            {"params": list(self.model.dynamics.parameters()), "lr": oc.lr_dynamics},
-            {"params": list(self.model.generator.parameters()), "lr": oc.lr_generator},
-        ]
-        seg = [p for p in self.model.segmenter.parameters() if p.requires_grad]
-        if seg:
-            groups.append({"params": seg, "lr": oc.lr_segmenter})
+            groups = [{"params": list(self.model.parameters()), "lr": oc.lr_dynamics, "name": "nofactor"}]
+        else:
+            groups = [
+                {"params": list(self.model.dynamics.parameters()), "lr": oc.lr_dynamics, "name": "dynamics"},
+                {"params": list(self.model.generator.parameters()), "lr": oc.lr_generator, "name": "generator"},
+            ]
+            # In stage 1 the segmenter gets no gradient, so Adam leaves it alone until stage 2.
+            seg = [p for p in self.model.segmenter.parameters() if p.requires_grad]
+            if seg:
+                groups.append({"params": seg, "lr": oc.lr_segmenter, "name": "segmenter"})
         opt = torch.optim.Adam(groups)
         sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=oc.decay)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
 
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
+        if self.cfg.optim.grad_clip > 0:
+            for group in optimizer.param_groups:
+                torch.nn.utils.clip_grad_norm_(group["params"], self.cfg.optim.grad_clip)
+
+
+def is_staged(cfg: TrainConfig) -> bool:
+    """Whether the run has a stage 1: the staged schedule, a model with a segmenter, and a share for it."""
+    return cfg.schedule == "staged" and uses_segmenter(cfg) and cfg.staged.share > 0
+
+
+def cache_every(cfg: TrainConfig) -> int:
+    """Stage 1's cached frame step: as set, or the largest that every training and validation clip lands on."""
+    if cfg.staged.cache.every:
+        return cfg.staged.cache.every
+    clips = (cfg.clips, cfg.val_clips)
+    return math.gcd(*[c.stride for c in clips], *[c.start for c in clips if c.starts == "fixed"]) or 1
 
 
 def load_segmenter_weights(model: OPA, path: str | Path) -> None:
@@ -214,14 +322,28 @@ def load_segmenter_weights(model: OPA, path: str | Path) -> None:
     model.segmenter.load_state_dict(blob["state_dict"])
 
 
+def _saved_stage(last: Path) -> int:
+    """The stage a training checkpoint was written in (2 for joint runs and checkpoints before stages)."""
+    blob = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
+    return int(blob.get("opa_stage", {}).get("stage", 2))
+
+
 def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | Path | None = None,
           resume: bool = False, log=print) -> dict[str, Any]:
-    """Train OPA on ``root`` into ``out``; returns the final validation metrics and paths."""
+    """Train ``cfg.method`` on ``root`` into ``out``; returns the final validation metrics and paths.
+
+    ``resume`` continues from ``out/checkpoints/last.ckpt`` when there is one; without one
+    the run starts afresh, by the same rules as a first run (the segmenter pre-trained, or
+    resumed pre-training, into ``out/pretrain-seg`` when ``segmenter`` is not given).
+    """
     root, out = Path(root), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     last = out / "checkpoints" / "last.ckpt"
     if last.is_file() and not resume:
         raise ValueError(f"{out}: holds a run already ({last}); pass --resume to continue it or choose a new --out")
+    resuming = resume and last.is_file()
+    if resume and not resuming:
+        log(f"{out}: no checkpoint yet, starting from the beginning")
     config_lib.save(cfg, out / "config.yaml")
     labels: Path | None = label_file(root, "train")
     if not uses_segmenter(cfg):
@@ -230,24 +352,25 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         raise FileNotFoundError(f"{labels}: no pseudo labels; run `opa pseudo-label {root}` first")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
 
-    if segmenter is None and not resume and uses_segmenter(cfg):
+    previous = read_json(out / "run.json") if resuming and (out / "run.json").is_file() else {}
+    if segmenter is None and previous.get("segmenter"):
+        segmenter = previous["segmenter"]
+    if segmenter is None and uses_segmenter(cfg):
         seg_out = out / "pretrain-seg"
-        if (seg_out / "segmenter.pt").is_file():
-            segmenter = seg_out / "segmenter.pt"
-        else:
+        if not (seg_out / "segmenter.pt").is_file():
             log(f"no --segmenter given: pre-training it first into {seg_out}")
             pretrain_segmenter(root, seg_out, replace(cfg.pretrain, segmenter=cfg.model.segmenter), log=log)
-            segmenter = seg_out / "segmenter.pt"
+        segmenter = seg_out / "segmenter.pt"
 
     module = OPAModule(cfg)
     module.image_dir = out / "images"
-    if segmenter is not None and not resume and isinstance(module.model, OPA):
+    module.log_fn = log
+    if segmenter is not None and isinstance(module.model, OPA):
+        # On a resume the checkpoint restores every weight; loading it anyway keeps the cache key of stage 1.
         load_segmenter_weights(module.model, segmenter)
     # Where the run came from, for `opa evaluate` and `opa report` to find the data and figures.
-    run_info = {"data": str(root.resolve()), "method": cfg.method, "finished": False,
-                "segmenter": str(Path(segmenter).resolve()) if segmenter is not None else None}
-    if resume and (out / "run.json").is_file():
-        run_info = {**read_json(out / "run.json"), "finished": False}
+    run_info = {**previous, "data": str(root.resolve()), "method": cfg.method, "schedule": cfg.schedule,
+                "finished": False, "segmenter": str(Path(segmenter).resolve()) if segmenter is not None else None}
     atomic_write_json(out / "run.json", run_info)
 
     with_gt = uses_ground_truth(cfg)
@@ -264,6 +387,31 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
                               generator=torch.Generator().manual_seed(cfg.seed))
     val_loader = (DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=collate_clips,
                              num_workers=cfg.num_workers) if len(val_ds) else None)
+    module.loaders[2] = (train_loader, val_loader)
+
+    max_seconds = cfg.max_minutes * 60 if cfg.max_minutes else None
+    if module.stage == 1 and not (resuming and _saved_stage(last) == 2):
+        assert isinstance(module.model, OPA)
+        cache = build_cache(module.model, root, out, replace(cfg.staged.cache, every=cache_every(cfg)), log=log)
+        cache_seconds = float(read_json(cache / "index.json")["seconds"])
+        run_info["cache"] = {"folder": str(cache), "seconds": cache_seconds}
+        atomic_write_json(out / "run.json", run_info)
+        cached_train = CachedClips(cache, "train", cfg.clips, seed=cfg.seed)
+        cached_val = CachedClips(cache, "val", cfg.val_clips)
+        if len(cached_train) == 0:
+            raise ValueError(f"{cache}: no cached training clips for {cfg.clips}")
+        batch = cfg.staged.batch_size or cfg.batch_size
+        module.loaders[1] = (
+            DataLoader(cached_train, batch_size=batch, num_workers=cfg.num_workers,
+                       sampler=EpochSampler(cached_train, cfg.seed, cfg.staged.epoch_steps * batch),
+                       generator=torch.Generator().manual_seed(cfg.seed)),
+            DataLoader(cached_val, batch_size=batch, num_workers=cfg.num_workers) if len(cached_val) else None)
+        if max_seconds is not None:
+            # The cache was built in stage 1's time: the budget is wall time, all of it.
+            module.stage1_seconds = cfg.staged.share * max_seconds - cache_seconds
+            max_seconds -= cache_seconds
+    elif module.stage == 1:
+        module.loaders[1] = module.loaders[2]  # restored into stage 2: stage 1's data is never asked for
 
     # last.ckpt after every epoch (monitoring the step count, which always grows), and
     # best.ckpt by val MSE when there is a val split.
@@ -280,24 +428,27 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         loggers.append(L.pytorch.loggers.TensorBoardLogger(out, name="tensorboard"))
     except ModuleNotFoundError:
         log("tensorboard is not installed: logging to CSV only")
+    staged = module.stage == 1 or (resuming and is_staged(cfg))
     trainer = L.Trainer(
-        max_epochs=cfg.max_epochs, max_steps=cfg.max_steps,
-        max_time={"minutes": cfg.max_minutes} if cfg.max_minutes else None,
+        # Stage 2 counts its own epochs (on_train_epoch_end); stage 1 is bounded by its budget.
+        max_epochs=-1 if staged else cfg.max_epochs, max_steps=cfg.max_steps,
+        max_time={"seconds": max(max_seconds, 1.0)} if max_seconds is not None else None,
         accelerator=cfg.accelerator, devices=cfg.devices, strategy=cfg.strategy, precision=cfg.precision,
         callbacks=callbacks, logger=loggers, log_every_n_steps=1 if len(train_loader) < 10 else 10,
-        gradient_clip_val=cfg.optim.grad_clip or None, num_sanity_val_steps=0,
+        num_sanity_val_steps=0, reload_dataloaders_every_n_epochs=1,
         enable_model_summary=False, default_root_dir=out, use_distributed_sampler=cfg.devices > 1,
     )
-    if resume and last.is_file():
+    if resuming:
         log(f"{last}: resuming")
-    trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resume and last.is_file() else None)
+    trainer.fit(module, ckpt_path=str(last) if resuming else None)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
     best = next((c for c in callbacks if getattr(c, "monitor", None) == "val/mse"), None)
     if best is not None and best.best_model_score is not None:
         metrics["best_val/mse"] = float(best.best_model_score)
     if trainer.is_global_zero:
         atomic_write_json(out / "run.json", {**run_info, "finished": True, "metrics": metrics,
-                                             "steps": int(trainer.global_step)})
+                                             "steps": int(trainer.global_step), "stage": module.stage,
+                                             "stage2_epoch": module.stage2_epoch})
     return {"metrics": metrics, "checkpoint": str(last), "out": str(out)}
 
 

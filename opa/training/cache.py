@@ -1,0 +1,250 @@
+"""Stage 1 of the staged schedule: what the segmenter finds in each frame, computed once.
+
+Training D and G on a frozen segmenter needs, per clip frame, only what the
+segmenter gives: the objects' boxes x_seg, scores and patches p_seg = (f_seg,
+m_seg), and the frame itself. A joint step recomputes them every time (Mask
+R-CNN forward and backward on the input frame, forward on the future frames);
+here they are computed once, stored as memory-mapped arrays, and read back, so
+a D/G step costs only D and G.
+
+Layout of ``RUN/cache/<key>/``::
+
+    index.json    videos (name, split, first row, frame indices), shapes, what the key covers, "complete"
+    frames.npy    (F, S, S, 3) uint8    frames at model resolution
+    boxes.npy     (F, D, 4) float32     x_seg, xyxy pixels
+    scores.npy    (F, D) float32        detection scores (ground truth: 1 where visible)
+    count.npy     (F,) int16            objects in use per frame
+    masks.npy     (F, D, P, P) float16  m_seg at the patch resolution
+    feats.npy     (F, D, C, P, P) float16  f_seg (RoIAlign features)
+
+``key`` hashes the segmenter's weights and settings, the dataset's manifest
+and the cache's own settings, so a changed segmenter (stage 2 trains it) is
+never read from a stale cache. An interrupted build resumes at the first
+video not yet written.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from opa import config as config_lib
+from opa.config import option
+from opa.data import store
+from opa.data.clips import ClipConfig, clip_indices, draw_start, gt_at_frames, resize_frame, valid_starts
+from opa.dynamics import cxcywh_to_xyxy
+from opa.io import atomic_write_json, read_json
+from opa.model import OPA, FrameObjects, patch_mask
+
+_ARRAYS = ("frames", "boxes", "scores", "count", "masks", "feats")
+
+
+@dataclass
+class CacheConfig:
+    every: int | None = option(None, "cache every k-th frame of a video (clip starts and strides must be multiples "
+                                     "of k); unset: the largest k the training and validation clips allow")
+    batch_size: int = option(16, "frames per segmenter pass while caching")
+    splits: tuple[str, ...] = option(("train", "val"), "splits cached (stage 1 trains on the first, validates on the second)")
+
+
+def cache_key(model: OPA, manifest: Path, cfg: CacheConfig) -> str:
+    """A digest of everything the cached arrays depend on."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(model.segmenter.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    settings = {"segmenter": config_lib.to_dict(model.cfg.segmenter), "patch": model.cfg.dynamics.patch_size,
+                "oracle": model.oracle, "every": cfg.every, "splits": list(cfg.splits)}
+    h.update(json.dumps(settings, sort_keys=True).encode())
+    h.update(manifest.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _frames_of(rec: store.VideoRecord, every: int) -> list[int]:
+    return list(range(0, rec.num_frames, every))
+
+
+@torch.no_grad()
+def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | None, slots: int, patch: int
+             ) -> list[tuple[np.ndarray, ...]]:
+    """Per frame: boxes, scores, masks, feats (numpy) of its detections or, for the oracle, its ground truth."""
+    out = []
+    if gt is None:
+        for d in model.segmenter.detect(images):
+            n = min(len(d), slots)
+            out.append((d.boxes[:n].numpy(), d.scores[:n].numpy(), patch_mask(d.masks[:n], patch).numpy(),
+                        d.features[:n].numpy()))
+        return out
+    # The oracle's entities are the ground-truth objects, one fixed slot each (encode_gt on every object).
+    t, o = gt["visible"].shape
+    batch = {k: v[:, None] for k, v in gt.items() if k != "ids"}
+    batch["valid"] = torch.ones(t, o, dtype=torch.bool)
+    ent, _ = model.encode_gt(images, batch, 0, torch.arange(o).expand(t, o))
+    boxes = cxcywh_to_xyxy(ent.boxes, model.image_size)
+    for i in range(t):
+        out.append((boxes[i].numpy(), ent.valid[i].float().numpy(), ent.masks[i].numpy(), ent.feats[i].numpy()))
+    return out
+
+
+def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig, log: Callable[[str], None] = print
+                ) -> Path:
+    """Run the segmenter (eval mode) over the cached frames of ``cfg.splits``; returns the cache folder.
+
+    A complete cache with the same key is reused as it is; caches of other keys in
+    ``run/cache`` are removed (they belong to a segmenter that no longer exists).
+    """
+    root = Path(root)
+    if not cfg.every or cfg.every < 1:
+        raise ValueError(f"cache.every must be a positive frame step, got {cfg.every}")
+    st = store.Store(root)
+    key = cache_key(model, root / "manifest.json", cfg)
+    top = Path(run) / "cache"
+    folder = top / key
+    if (folder / "index.json").is_file() and read_json(folder / "index.json").get("complete"):
+        return folder
+    if top.is_dir():
+        for stale in top.iterdir():
+            if stale.is_dir() and stale.name != key:
+                log(f"{stale}: a cache of another segmenter or dataset, removed")
+                shutil.rmtree(stale)
+    folder.mkdir(parents=True, exist_ok=True)
+    videos = [rec for split in cfg.splits for rec in st.videos(split)]
+    if not videos:
+        raise ValueError(f"{root}: no videos in splits {', '.join(cfg.splits)} to cache")
+    size, patch = model.image_size, model.cfg.dynamics.patch_size
+    channels = model.cfg.dynamics.feature_channels
+    oracle = model.oracle
+    if oracle and not all(rec.has_gt for rec in videos):
+        raise ValueError(f"{root}: opa-oracle needs ground truth, and some videos have none")
+    slots = max(rec.num_objects for rec in videos) if oracle else model.cfg.segmenter.detections_per_image
+    index: dict[str, Any] = {"key": key, "data": str(root.resolve()), "oracle": oracle, "every": cfg.every,
+                             "size": size, "patch": patch, "slots": slots, "videos": [], "complete": False}
+    row = 0
+    for rec in videos:
+        frames = _frames_of(rec, cfg.every)
+        index["videos"].append({"name": rec.name, "split": rec.split, "row": row, "frames": frames})
+        row += len(frames)
+    shapes = {"frames": ((row, size, size, 3), np.uint8), "boxes": ((row, slots, 4), np.float32),
+              "scores": ((row, slots), np.float32), "count": ((row,), np.int16),
+              "masks": ((row, slots, patch, patch), np.float16),
+              "feats": ((row, slots, channels, patch, patch), np.float16)}
+    progress_path = folder / "progress.json"
+    done = read_json(progress_path)["videos_done"] if progress_path.is_file() else 0
+    mode = "r+" if done else "w+"
+    arrays = {name: np.lib.format.open_memmap(folder / f"{name}.npy", mode=mode, dtype=dt, shape=shape)
+              for name, (shape, dt) in shapes.items()}
+    was_training = model.training
+    model.eval()
+    start = time.perf_counter()
+    try:
+        with tqdm(total=row, initial=sum(len(v["frames"]) for v in index["videos"][:done]), unit="frame",
+                  desc="caching detections", dynamic_ncols=True) as bar:
+            for vi in range(done, len(videos)):
+                rec, entry = videos[vi], index["videos"][vi]
+                frames = np.stack([resize_frame(st.read_frame(rec.name, f), size) for f in entry["frames"]])
+                gt = gt_at_frames(st.ground_truth(rec.name), entry["frames"], rec.height, rec.width, size) if oracle else None
+                images = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)
+                r0 = entry["row"]
+                arrays["frames"][r0:r0 + len(frames)] = frames
+                for c0 in range(0, len(frames), cfg.batch_size):
+                    sub = None if gt is None else {k: v[c0:c0 + cfg.batch_size] for k, v in gt.items() if k != "ids"}
+                    found = _objects(model, images[c0:c0 + cfg.batch_size], sub, slots, patch)
+                    for i, (boxes, scores, masks, feats) in enumerate(found):
+                        r, n = r0 + c0 + i, len(boxes)
+                        arrays["count"][r] = n
+                        arrays["boxes"][r, :n], arrays["scores"][r, :n] = boxes, scores
+                        arrays["masks"][r, :n], arrays["feats"][r, :n] = masks, feats
+                    bar.update(len(found))
+                for a in arrays.values():
+                    a.flush()
+                atomic_write_json(progress_path, {"videos_done": vi + 1})
+    finally:
+        model.train(was_training)
+    index["seconds"] = round(time.perf_counter() - start, 1)
+    index["complete"] = True
+    atomic_write_json(folder / "index.json", index)
+    log(f"{folder}: {row} frames of {len(videos)} videos cached in {index['seconds']:.0f} s")
+    return folder
+
+
+class CachedClips(Dataset):
+    """Clips of one split read from a cache: ``frames`` (T, 3, S, S) and their objects (T, D, ...).
+
+    Starts and clip frames follow ``cfg`` as :class:`opa.data.clips.ClipDataset`'s do, restricted to
+    the cached frames; random starts are drawn from (seed, epoch, index) in the same way.
+    """
+
+    def __init__(self, folder: str | Path, split: str, cfg: ClipConfig, seed: int = 0):
+        folder = Path(folder)
+        index = read_json(folder / "index.json")
+        if not index.get("complete"):
+            raise ValueError(f"{folder}: an incomplete cache")
+        every = index["every"]
+        if cfg.stride % every or (cfg.starts == "fixed" and cfg.start % every):
+            raise ValueError(f"clips with start {cfg.start} and stride {cfg.stride} need frames the cache "
+                             f"skips (it holds every {every}th frame); set staged.cache.every to a divisor")
+        self.cfg, self.seed, self.epoch = cfg, seed, 0
+        self.arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS}
+        self.items: list[tuple[str, int, list[int]]] = []
+        for v in index["videos"]:
+            if v["split"] != split:
+                continue
+            n = v["frames"][-1] + 1
+            starts = [s for s in valid_starts(n, cfg) if s % every == 0]
+            if cfg.starts == "all":
+                self.items.extend((v["name"], v["row"], [s]) for s in starts)
+            elif starts:
+                self.items.append((v["name"], v["row"], starts))
+        self.every = every
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        name, row, starts = self.items[i]
+        start = draw_start(starts, self.seed, self.epoch, i)
+        rows = [row + f // self.every for f in clip_indices(start, self.cfg)]
+        a = {k: torch.from_numpy(np.ascontiguousarray(v[rows])) for k, v in self.arrays.items()}
+        return {"frames": a["frames"].permute(0, 3, 1, 2).float().div_(255.0), "video": name,
+                "indices": torch.tensor(clip_indices(start, self.cfg)), "boxes": a["boxes"], "scores": a["scores"],
+                "count": a["count"].long(), "masks": a["masks"], "feats": a["feats"]}
+
+
+def find_objects(model: OPA, clips: torch.Tensor) -> FrameObjects:
+    """What a cache would hold for clips (B, T, 3, S, S) of the segmenter's detections, without a cache."""
+    b, t = clips.shape[:2]
+    slots = model.cfg.segmenter.detections_per_image
+    was_training = model.training
+    model.eval()
+    try:
+        found = _objects(model, clips.flatten(0, 1), None, slots, model.cfg.dynamics.patch_size)
+    finally:
+        model.train(was_training)
+
+    def padded(k: int) -> torch.Tensor:
+        rows = [torch.from_numpy(np.asarray(f[k])) for f in found]
+        out = rows[0].new_zeros(len(rows), slots, *rows[0].shape[1:])
+        for i, r in enumerate(rows):
+            out[i, :len(r)] = r
+        return out.view(b, t, slots, *out.shape[2:])
+
+    count = torch.tensor([len(f[0]) for f in found]).view(b, t)
+    return FrameObjects(boxes=padded(0), scores=padded(1), masks=padded(2), feats=padded(3).half(), count=count)
+
+
+def frame_objects(batch: dict[str, Any]) -> FrameObjects:
+    """A collated batch of :class:`CachedClips` items as the model's :class:`FrameObjects`."""
+    return FrameObjects(boxes=batch["boxes"], scores=batch["scores"], masks=batch["masks"].float(),
+                        feats=batch["feats"], count=batch["count"])

@@ -1,0 +1,175 @@
+"""The staged schedule: the detection cache stands in for the segmenter exactly, goes stale with it,
+resumes, and a staged run moves from stage 1 to joint training with one log and checkpoint sequence."""
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from opa import config as config_lib
+from opa.data.clips import ClipConfig, ClipDataset, collate_clips
+from opa.io import read_json
+from opa.model import OPA
+from opa.training import cache as cache_mod
+from opa.training.cache import CacheConfig, CachedClips, build_cache, frame_objects
+from opa.training.train import TrainConfig, load_checkpoint, train
+
+TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+QUIET = lambda m: None  # noqa: E731
+
+
+def _cfg(*overrides: str) -> TrainConfig:
+    return config_lib.load(TrainConfig, TINY, list(overrides))
+
+
+@pytest.fixture(scope="module")
+def segmenter_run(tiny_labels, tmp_path_factory) -> Path:
+    """A joint run, for its pre-trained segmenter (OUT/pretrain-seg/segmenter.pt)."""
+    out = tmp_path_factory.mktemp("seg_run")
+    train(tiny_labels, out, _cfg("schedule=joint", "max_steps=1"), log=QUIET)
+    return out / "pretrain-seg" / "segmenter.pt"
+
+
+def _model(seg: Path, oracle: bool = False) -> OPA:
+    from opa.training.train import load_segmenter_weights
+
+    torch.manual_seed(0)
+    model = OPA(_cfg().model, oracle=oracle)
+    load_segmenter_weights(model, seg)
+    return model.eval()
+
+
+@pytest.mark.parametrize("oracle", [False, True])
+def test_cached_rollout_equals_the_live_segmenter(tiny_labels, segmenter_run, tmp_path, oracle):
+    """Stage 1 trains on exactly what the segmenter would give: same frames, same predictions."""
+    model = _model(segmenter_run, oracle)
+    clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
+    folder = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=1, batch_size=3), log=QUIET)
+    cached = next(iter(DataLoader(CachedClips(folder, "train", clips), batch_size=2)))
+    live = collate_clips([ClipDataset(tiny_labels, "train", clips)[i] for i in range(2)])
+    assert torch.equal(cached["frames"], live["frames"])
+    with torch.no_grad():
+        want = model.rollout(live["frames"][:, 0], 2, live["gt"])
+        got = model.cached_rollout(cached["frames"][:, 0], frame_objects(cached), 2)
+    for w, g in zip(want, got):
+        assert torch.equal(w["valid"], g["valid"])
+        assert torch.allclose(w["boxes"], g["boxes"], atol=1e-4)
+        # Features are stored in float16: the frames agree to well under one grey level.
+        assert (w["I_hat"] - g["I_hat"]).abs().max() < 2e-3
+
+
+def test_cache_key_follows_the_segmenter_and_stale_caches_go(tiny_labels, segmenter_run, tmp_path):
+    model = _model(segmenter_run)
+    cfg = CacheConfig(every=3)
+    first = build_cache(model, tiny_labels, tmp_path, cfg, log=QUIET)
+    assert build_cache(model, tiny_labels, tmp_path, cfg, log=QUIET) == first  # reused
+    with torch.no_grad():
+        next(model.segmenter.parameters()).add_(0.01)  # stage 2 trains the segmenter
+    messages: list[str] = []
+    second = build_cache(model, tiny_labels, tmp_path, cfg, log=messages.append)
+    assert second != first and not first.exists()
+    assert any("another segmenter" in m for m in messages)
+    index = read_json(second / "index.json")
+    assert index["complete"] and all(v["frames"] == list(range(0, 10, 3)) for v in index["videos"])
+
+
+def test_interrupted_cache_build_resumes_at_the_next_video(tiny_labels, segmenter_run, tmp_path, monkeypatch):
+    model = _model(segmenter_run)
+    cfg = CacheConfig(every=2)
+    whole = build_cache(model, tiny_labels, tmp_path / "whole", cfg, log=QUIET)
+    real = cache_mod._objects
+    calls = {"n": 0}
+
+    def dies_on_the_second_video(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(cache_mod, "_objects", dies_on_the_second_video)
+    with pytest.raises(KeyboardInterrupt):
+        build_cache(model, tiny_labels, tmp_path / "split", cfg, log=QUIET)
+    part = tmp_path / "split" / "cache" / whole.name
+    assert read_json(part / "progress.json") == {"videos_done": 1}
+    monkeypatch.setattr(cache_mod, "_objects", real)
+    seen = []
+    monkeypatch.setattr(cache_mod, "_objects", lambda *a, **k: seen.append(1) or real(*a, **k))
+    build_cache(model, tiny_labels, tmp_path / "split", cfg, log=QUIET)
+    n_videos = len(read_json(whole / "index.json")["videos"])
+    assert len(seen) == n_videos - 1  # only the videos not yet written
+    for name in ("frames", "boxes", "count", "feats"):
+        assert np.array_equal(np.load(whole / f"{name}.npy"), np.load(part / f"{name}.npy"))
+
+
+def test_cache_refuses_clips_it_does_not_hold(tiny_labels, segmenter_run, tmp_path):
+    folder = build_cache(_model(segmenter_run), tiny_labels, tmp_path, CacheConfig(every=2), log=QUIET)
+    with pytest.raises(ValueError, match="every 2th frame"):
+        CachedClips(folder, "train", ClipConfig(size=64, start=0, stride=1, horizon=2))
+
+
+def test_stage1_learns_only_dynamics_and_generator(tiny_labels, segmenter_run, tmp_path):
+    model = _model(segmenter_run).train()
+    clips = ClipConfig(size=64, start=0, stride=2, context=1, horizon=2)
+    folder = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=2), log=QUIET)
+    batch = next(iter(DataLoader(CachedClips(folder, "train", clips), batch_size=3)))
+    seg_before = [p.detach().clone() for p in model.segmenter.parameters()]
+    opt = torch.optim.Adam([*model.dynamics.parameters(), *model.generator.parameters()], lr=1e-3)
+    first = None
+    for _ in range(150):
+        terms, _ = model.cached_losses(batch["frames"], frame_objects(batch))
+        first = first or float(terms["L_pred"])
+        if float(terms["L_pred"]) < 0.7 * first:
+            break
+        opt.zero_grad()
+        terms["L"].backward()
+        assert all(p.grad is None for p in model.segmenter.parameters())
+        opt.step()
+    assert float(terms["L_pred"]) < 0.7 * first
+    assert all(torch.equal(a, b) for a, b in zip(seg_before, model.segmenter.parameters()))
+
+
+def _stages(run: Path) -> list[tuple[int, float]]:
+    rows = []
+    for f in sorted((run / "logs").glob("version_*/metrics.csv")):
+        with open(f, newline="") as fh:
+            rows += [(int(r["step"]), float(r["train/stage"])) for r in csv.DictReader(fh) if r.get("train/stage")]
+    return rows
+
+
+def test_staged_run_switches_to_joint_and_resumes_across_the_switch(tiny_labels, segmenter_run, tmp_path):
+    cfg = _cfg("staged.epochs=1", "staged.epoch_steps=3", "max_epochs=1", "log_images=0")
+    messages: list[str] = []
+    train(tiny_labels, tmp_path / "whole", cfg, segmenter=segmenter_run, log=messages.append)
+    info = read_json(tmp_path / "whole" / "run.json")
+    assert info["finished"] and info["stage"] == 2 and info["stage2_epoch"] == 1
+    assert any(m.startswith("stage 2 (joint training) from step 3") for m in messages)
+    stages = dict(_stages(tmp_path / "whole"))
+    assert {s for st, s in stages.items() if st < 3} == {1.0} and 2.0 in stages.values()
+    assert (tmp_path / "whole" / "cache").is_dir()
+
+    # Stopped at the end of stage 1, then resumed: the same weights as the uninterrupted run.
+    split = tmp_path / "split"
+    train(tiny_labels, split, replace(cfg, max_steps=3), segmenter=segmenter_run, log=QUIET)
+    assert read_json(split / "run.json")["stage"] == 1
+    train(tiny_labels, split, cfg, segmenter=segmenter_run, resume=True, log=QUIET)
+    a = load_checkpoint(tmp_path / "whole" / "checkpoints" / "last.ckpt").state_dict()
+    b = load_checkpoint(split / "checkpoints" / "last.ckpt").state_dict()
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+
+
+def test_resume_without_a_checkpoint_is_a_fresh_run_with_its_segmenter(tiny_labels, segmenter_run, tmp_path):
+    """--resume before the first checkpoint must load --segmenter, not train from a random one."""
+    cfg = _cfg("schedule=joint", "max_steps=1", "log_images=0")
+    train(tiny_labels, tmp_path / "fresh", cfg, segmenter=segmenter_run, log=QUIET)
+    messages: list[str] = []
+    train(tiny_labels, tmp_path / "resumed", cfg, segmenter=segmenter_run, resume=True, log=messages.append)
+    assert any("no checkpoint yet" in m for m in messages)
+    a = load_checkpoint(tmp_path / "fresh" / "checkpoints" / "last.ckpt").state_dict()
+    b = load_checkpoint(tmp_path / "resumed" / "checkpoints" / "last.ckpt").state_dict()
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    assert read_json(tmp_path / "resumed" / "run.json")["segmenter"] == str(segmenter_run.resolve())

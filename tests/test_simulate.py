@@ -1,10 +1,13 @@
 """opa simulate: stacks fall, ground truth matches the pixels, runs repeat and resume."""
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 import os
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -215,6 +218,127 @@ def test_vcom_violation_puts_centre_of_mass_outside_support():
         local = np.array([c * d[0] - s * d[1], s * d[0] + c * d[1]])
         excess = np.abs(local) - np.array(support.dims[:2]) / 2
         assert np.isclose(excess.max(), sim.VCOM_MARGIN, atol=1e-6)
+
+
+def _drawn(look: str, videos: int = 40) -> dict[str, Any]:
+    """What the scenes of a look drew: texture families and every randomised light and camera value."""
+    scenes = [sim.sample_scene(SimConfig(look=look, seed=5), i) for i in range(videos)]
+    return {
+        "families": {s.look[k]["kind"] for s in scenes for k in ("floor", "wall")},
+        "warmth": [abs(s.look["key_light"]["warmth"]) for s in scenes],
+        # degrees between where the key light comes from and the camera's side
+        "key_from": [abs((s.look["key_light"]["azimuth"] + 180) % 360 - 180) for s in scenes],
+        "ambient": [s.look["ambient"] for s in scenes],
+        "elevation": [s.camera["elevation"] for s in scenes],
+        "distance": [s.camera["distance_scale"] for s in scenes],
+        "azimuth": [abs(s.camera["azimuth"]) for s in scenes],
+    }
+
+
+def test_unseen_look_draws_nothing_the_hard_look_draws():
+    hard, unseen = _drawn("hard"), _drawn("unseen")
+    assert hard["families"] == set(sim.LOOKS["hard"].families)
+    assert unseen["families"] == set(sim.LOOKS["unseen"].families)
+    assert not hard["families"] & unseen["families"]
+    assert hard["families"] >= {"marble", "wood", "gravel", "fabric"}
+    for key in ("warmth", "key_from", "ambient", "elevation", "distance", "azimuth"):
+        assert max(hard[key]) < min(unseen[key]), key
+
+
+def test_hard_look_varies_textures_lights_and_camera_across_videos(tmp_path):
+    drawn = _drawn("hard", videos=12)
+    assert len(drawn["families"]) >= 5
+    for key in ("warmth", "key_from", "ambient", "elevation", "distance", "azimuth"):
+        assert np.std(drawn[key]) > 0, key
+    cfg = SimConfig(**{**TINY, "look": "hard", "videos": 4, "frames": 1, "seed": 5})
+    simulate(cfg, tmp_path, log=_quiet)
+    st = Store(tmp_path)
+    backgrounds = []
+    for rec in st.videos():
+        frame = st.read_frame(rec.name, 0).astype(float)
+        objects = np.zeros(frame.shape[:2], bool)
+        for o in st.ground_truth(rec.name)["frames"][0]:
+            objects |= decode_mask(o["mask"])
+        backgrounds.append(frame[~objects].mean(0))
+    # Every pair of videos has a visibly different floor and wall (mean RGB apart by > 8 of 255).
+    gaps = [np.abs(a - b).max() for i, a in enumerate(backgrounds) for b in backgrounds[i + 1:]]
+    assert min(gaps) > 8, gaps
+
+
+def test_light_tint_shows_in_the_pixels():
+    cfg = SimConfig(**{**TINY, "look": "hard", "frames": 1})
+    scene = sim.sample_scene(cfg, 0)
+    red_over_blue = {}
+    for warmth in (-0.8, 0.8):
+        look = copy.deepcopy(scene.look)
+        colour = [float(x) for x in sim.light_colour(warmth)]
+        for light in look["lights"]:
+            light["colour"] = colour
+        look["ambient_colour"] = colour
+        render = sim.Simulation(cfg, dataclasses.replace(scene, look=look))
+        frame = render.render_rgb().astype(float)
+        render.close()
+        red_over_blue[warmth] = frame[..., 0].mean() / frame[..., 2].mean()
+    assert red_over_blue[0.8] > 1.2 * red_over_blue[-0.8]
+
+
+@pytest.mark.parametrize("look", ["hard", "unseen"])
+def test_randomised_cameras_keep_the_stack_in_frame(look):
+    size = 48
+    cfg = SimConfig(**{**TINY, "look": look, "size": size, "frames": 20, "max_height": 6, "seed": 8})
+    all_in = []
+    for i in range(5):
+        _, _, truth = sim.simulate_video(cfg, i)
+        # Before it falls, the whole stack is in view: no visible object touches the border.
+        for o in truth[0]:
+            if o["visible"]:
+                x0, y0, x1, y1 = o["box"]
+                assert x0 > 0 and y0 > 0 and x1 < size and y1 < size, (look, i, o["id"])
+        all_in += [all(0 <= c < size for o in frame for c in o["center"]) for frame in truth]
+    # And while it falls, every object's centre stays in the image in most frames.
+    assert np.mean(all_in) >= 0.9
+
+
+def test_randomised_looks_repeat_byte_for_byte_and_name_their_look(tmp_path):
+    for look in ("hard", "unseen"):
+        cfg = {**TINY, "look": look, "videos": 2, "frames": 3}
+        simulate(SimConfig(**cfg), tmp_path / f"{look}-a", log=_quiet)
+        simulate(SimConfig(**cfg), tmp_path / f"{look}-b", log=_quiet)
+        simulate(SimConfig(**{**cfg, "seed": 4}), tmp_path / f"{look}-c", log=_quiet)
+        a, b, c = (_tree_bytes(tmp_path / f"{look}-{x}") for x in "abc")
+        assert a == b and a != c
+        assert all(Path(name).parts[1].startswith(f"blocks-{look}-h=") for name in a)
+
+
+def test_same_seed_same_stacks_in_every_look(tmp_path):
+    # Only textures, lights and camera differ, so looks can be compared on the same stacks.
+    cfg = {**TINY, "videos": 2, "frames": 6}
+    trajectories = {}
+    for look in ("easy", "hard", "unseen"):
+        simulate(SimConfig(**{**cfg, "look": look}), tmp_path / look, log=_quiet)
+        st = Store(tmp_path / look)
+        trajectories[look] = [[o["position"] for f in st.ground_truth(rec.name)["frames"] for o in f]
+                              for rec in sorted(st.videos(), key=lambda r: r.name.split("-v=")[1])]
+    assert trajectories["easy"] == trajectories["hard"] == trajectories["unseen"]
+
+
+def test_textures_repeat_without_a_seam():
+    # Floors and walls repeat their texture every `span` units: where copies meet must look
+    # like any other place inside one (the gradient, which cannot tile, spans the room instead).
+    rng = np.random.default_rng(0)
+    for kind in set(sim.TEXTURE_FAMILIES) - {"gradient"}:
+        img = sim.make_texture(sim._sample_texture(rng, (kind,))).astype(float)
+        for axis in (0, 1):
+            rows = np.moveaxis(img, axis, 0)
+            inside = np.abs(np.diff(rows, axis=0)).mean(axis=(1, 2)).max()
+            assert np.abs(rows[0] - rows[-1]).mean() <= 1.25 * inside, (kind, axis)
+
+
+def test_unseen_preset_config():
+    from opa import config as config_lib
+
+    cfg = config_lib.load(SimConfig, Path(__file__).parents[1] / "configs" / "simulate-unseen.yaml")
+    assert cfg.look == "unseen" and cfg.shapes == "blocks"
 
 
 def test_cli_writes_resolved_config_and_inspect_reports(tmp_path, capsys):

@@ -12,13 +12,14 @@ beside the frames for evaluation; OPA itself never trains on it.
 """
 from __future__ import annotations
 
+import colorsys
 import math
 import multiprocessing as mp
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Callable, Literal
 
 # MuJoCo picks its GL backend at import; headless machines need EGL.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -32,6 +33,7 @@ try:
 except ImportError:  # CPU-only torch builds come without it
     pass
 
+import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
@@ -65,14 +67,20 @@ class SimConfig:
     min_height: int = option(2, "fewest objects in a stack")
     max_height: int = option(6, "most objects in a stack")
     shapes: Literal["blocks", "ccs"] = option("blocks", "blocks: cuboids only; ccs: cuboids, cylinders, spheres")
-    look: Literal["easy", "hard"] = option("easy", "easy: fixed textures and light; hard: randomised per video, camera jitter")
+    look: Literal["easy", "hard", "unseen"] = option(
+        "easy", "easy: fixed textures and light. hard (training): per video, floor/wall textures from tiles, noise, "
+        "stripes, gradient, marble, wood, gravel, fabric; light tint below 0.5; key light within 75 deg of the "
+        "camera's side; ambient 0.12-0.30; camera elevation within 10 deg of --elevation, distance 0.90-1.15x, "
+        "azimuth within 10 deg. unseen (test sets) draws none of hard's values: brick, terrazzo, concrete, "
+        "flagstone; tint 0.5-0.8; key light from behind (105-255 deg); ambient 0.30-0.42; elevation 10-20 deg "
+        "above --elevation, distance 1.15-1.30x, azimuth 10-20 deg")
     stable_fraction: float = option(0.0, "share of stacks built without a violation (they stay up)")
     vpsf_fraction: float = option(0.5, "in ccs scenes, share of unstable stacks that fail by a non-flat support")
     unique_colors: bool = option(True, "every object of a stack a different colour")
     timestep: float = option(0.003, "physics timestep in seconds")
     steps_per_frame: int = option(42, "physics steps between frames")
     fovy: float = option(45.0, "camera vertical field of view in degrees")
-    elevation: float = option(15.0, "camera looks down at this many degrees")
+    elevation: float = option(15.0, "camera looks down at this many degrees (hard: within 10 of it; unseen: 10-20 more)")
     seed: int = option(0, "run seed; video i is seeded from (seed, i)")
     splits: str = option("0.8,0.1,0.1", "train,val,test fractions")
     workers: int = option(1, "parallel rendering processes")
@@ -194,8 +202,86 @@ def _support_offset(rng: np.random.Generator, support: Obj, violate: bool) -> np
     return np.array([c * local[0] - s * local[1], s * local[0] + c * local[1]])
 
 
+@dataclass(frozen=True)
+class LookRanges:
+    """What a randomised look draws from, per video.
+
+    ``hard`` (for training) and ``unseen`` (for testing) share no texture family
+    and no value of any range below, so that a test set in the unseen look has
+    textures, light colours, light directions, ambient levels and camera poses
+    that a model trained on hard never saw. Intervals are half-open [lo, hi).
+    """
+
+    families: tuple[str, ...]  # floor and wall texture families (see TEXTURE_FAMILIES)
+    warmth: tuple[float, float]  # |light tint|: 0 white, 1 the full warm (orange) or cool (blue) colour
+    key_azimuth: tuple[float, float]  # degrees the shadow-casting light comes from; 0 = from the camera's side
+    ambient: tuple[float, float]
+    elevation: tuple[float, float]  # degrees added to cfg.elevation
+    distance: tuple[float, float]  # camera distance as a multiple of the framing distance
+    azimuth: tuple[float, float]  # |camera azimuth| in degrees, to either side
+
+
+LOOKS: dict[str, LookRanges] = {
+    "hard": LookRanges(
+        families=("tiles", "noise", "stripes", "gradient", "marble", "wood", "gravel", "fabric"),
+        warmth=(0.0, 0.5), key_azimuth=(-75.0, 75.0), ambient=(0.12, 0.3),
+        elevation=(-10.0, 10.0), distance=(0.9, 1.15), azimuth=(0.0, 10.0),
+    ),
+    "unseen": LookRanges(
+        families=("brick", "terrazzo", "concrete", "flagstone"),
+        warmth=(0.5, 0.8), key_azimuth=(105.0, 255.0), ambient=(0.3, 0.42),
+        elevation=(10.0, 20.0), distance=(1.15, 1.3), azimuth=(10.0, 20.0),
+    ),
+}
+KEY_ALTITUDE = (30.0, 70.0)  # degrees above the horizon of the shadow-casting light, in both looks
+
+
+def _muted_pair(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Two muted colours, a grey level with a slight tint, so objects' pure colours stand out."""
+    base = np.clip(rng.uniform(0.2, 0.8) + rng.uniform(-0.12, 0.12, 3), 0, 1)
+    other = np.clip(base * rng.uniform(0.6, 1.1) + rng.uniform(-0.06, 0.06, 3), 0, 1)
+    return base, other
+
+
+def _hsv(rng: np.random.Generator, box: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """An RGB colour drawn uniformly from a (hue, saturation, value) box."""
+    return np.array(colorsys.hsv_to_rgb(*(rng.uniform(lo, hi) for lo, hi in box)))
+
+
+def _sample_texture(rng: np.random.Generator, families: tuple[str, ...]) -> dict[str, Any]:
+    """A floor or wall texture: family, its colours, scale, seed and size in the world."""
+    kind = str(rng.choice(families))
+    fam = TEXTURE_FAMILIES[kind]
+    if fam.colours is None:
+        a, b = _muted_pair(rng)
+    else:
+        a, b = _hsv(rng, fam.colours[0]), _hsv(rng, fam.colours[1])
+        if rng.uniform() < fam.swap:
+            a, b = b, a
+    return {
+        "kind": kind,
+        "rgb1": [round(float(x), 4) for x in a],
+        "rgb2": [round(float(x), 4) for x in b],
+        "tiles": int(rng.integers(*fam.tiles)),
+        "seed": int(rng.integers(2**31)),
+        "span": round(float(rng.uniform(*fam.span)), 3),
+        "gloss": fam.gloss,
+        "size": RANDOM_TEXTURE_SIZE,
+    }
+
+
+def light_colour(warmth: float) -> np.ndarray:
+    """RGB gains of a light: warmth > 0 towards tungsten orange, < 0 towards overcast blue.
+
+    Normalised to a mean of 1, so that tinting changes a light's colour, not its strength.
+    """
+    target = np.array([1.0, 0.78, 0.52]) if warmth > 0 else np.array([0.62, 0.8, 1.0])
+    c = 1 + abs(warmth) * (target - 1)
+    return c / c.mean()
+
+
 def _sample_look(rng: np.random.Generator, look: str) -> dict[str, Any]:
-    """Floor/wall textures and lights: fixed for "easy", randomised for "hard"."""
+    """Floor/wall textures and lights: fixed for "easy", drawn from ``LOOKS[look]`` otherwise."""
     if look == "easy":
         return {
             "floor": {"kind": "tiles", "rgb1": [0.55, 0.55, 0.55], "rgb2": [0.35, 0.35, 0.35], "tiles": 8, "seed": 1},
@@ -209,24 +295,60 @@ def _sample_look(rng: np.random.Generator, look: str) -> dict[str, Any]:
             ],
             "ambient": 0.25,
         }
-
-    def tex() -> dict[str, Any]:
-        # Muted colours: a grey level with a slight tint, so objects' pure colours stand out.
-        base = np.clip(rng.uniform(0.2, 0.8) + rng.uniform(-0.12, 0.12, 3), 0, 1)
-        other = np.clip(base * rng.uniform(0.6, 1.1) + rng.uniform(-0.06, 0.06, 3), 0, 1)
-        return {
-            "kind": str(rng.choice(["tiles", "noise", "stripes", "gradient"])),
-            "rgb1": [float(x) for x in base],
-            "rgb2": [float(x) for x in other],
-            "tiles": int(rng.integers(3, 12)),
-            "seed": int(rng.integers(2**31)),
-        }
-
-    lights = []
-    for i in range(5):
+    r = LOOKS[look]
+    floor, wall = _sample_texture(rng, r.families), _sample_texture(rng, r.families)
+    # One key light casts the shadows; sun-and-sky-like, the fills and the ambient get
+    # the opposite tint at half strength, so a warm key comes with cool shadows.
+    warmth = float(rng.choice([-1.0, 1.0]) * rng.uniform(*r.warmth))
+    azimuth, altitude = float(rng.uniform(*r.key_azimuth)), float(rng.uniform(*KEY_ALTITUDE))
+    az, alt = math.radians(azimuth), math.radians(altitude)
+    key_dir = [-math.sin(az) * math.cos(alt), math.cos(az) * math.cos(alt), -math.sin(alt)]
+    key, fill = light_colour(warmth), light_colour(-warmth / 2)
+    lights = [{"dir": [round(x, 5) for x in key_dir], "diffuse": round(float(rng.uniform(0.35, 0.6)), 4),
+               "shadow": True, "colour": [round(float(x), 4) for x in key]}]
+    for _ in range(4):
         d = [float(rng.uniform(-1, 1)), float(rng.uniform(-0.2, 1)), float(-rng.uniform(0.3, 1.0))]
-        lights.append({"dir": d, "diffuse": float(rng.uniform(0.1, 0.5)), "shadow": i == 0})
-    return {"floor": tex(), "wall": tex(), "lights": lights, "ambient": float(rng.uniform(0.15, 0.35))}
+        lights.append({"dir": [round(x, 5) for x in d], "diffuse": round(float(rng.uniform(0.05, 0.2)), 4),
+                       "shadow": False, "colour": [round(float(x), 4) for x in fill]})
+    return {
+        "floor": floor, "wall": wall, "lights": lights,
+        "ambient": round(float(rng.uniform(*r.ambient)), 4),
+        "ambient_colour": [round(float(x), 4) for x in fill],
+        "key_light": {"warmth": round(warmth, 4), "azimuth": round(azimuth, 3), "altitude": round(altitude, 3)},
+    }
+
+
+def _sample_camera(rng: np.random.Generator, cfg: SimConfig, objs: list[Obj], height: float) -> dict[str, float]:
+    """Where the camera looks from: fixed framing for "easy", drawn from ``LOOKS[cfg.look]`` otherwise."""
+    # Distance at which the stack's height spans the middle half of the image
+    # (short stacks framed as if 2 units tall, so one block is at most about a
+    # third of the image wide). A middle third made blocks of tall stacks ~9 px
+    # at 112, too small for flow and detection; falling blocks mostly stay in view.
+    framing = FRAMING * max(height, 2.0) / math.tan(math.radians(cfg.fovy) / 2)
+    centre_x = float(np.mean([o.pos[0] for o in objs]))
+    camera = {
+        "fovy": cfg.fovy,
+        "elevation": cfg.elevation,
+        "azimuth": 0.0,
+        "distance": framing,
+        "lookat_x": centre_x,
+        "lookat_y": float(np.mean([o.pos[1] for o in objs])),
+        "lookat_z": height / 2,
+        "stack_height": height,
+    }
+    if cfg.look == "easy":
+        return camera
+    r = LOOKS[cfg.look]
+    scale = float(rng.uniform(*r.distance))
+    camera.update(
+        elevation=cfg.elevation + float(rng.uniform(*r.elevation)),
+        azimuth=float(rng.choice([-1.0, 1.0]) * rng.uniform(*r.azimuth)),
+        distance=framing * scale,
+        distance_scale=scale,
+        lookat_x=centre_x + float(rng.uniform(-0.05, 0.05)) * height,
+        lookat_z=height / 2 + float(rng.uniform(-0.05, 0.05)) * height,
+    )
+    return camera
 
 
 def sample_scene(cfg: SimConfig, index: int) -> Scene:
@@ -272,23 +394,7 @@ def sample_scene(cfg: SimConfig, index: int) -> Scene:
         o.pos = [float(p[0] - base[0]), float(p[1] - base[1]), z + o.height / 2 + GAP]
         z += o.height + GAP
 
-    height = z
-    jitter = cfg.look == "hard"
-    camera = {
-        "fovy": cfg.fovy,
-        "elevation": cfg.elevation + (float(rng.uniform(-3, 3)) if jitter else 0.0),
-        "azimuth": float(rng.uniform(-5, 5)) if jitter else 0.0,
-        # Distance at which the stack's height spans the middle half of the image
-        # (short stacks framed as if 2 units tall, so one block is at most about a
-        # third of the image wide). A middle third made blocks of tall stacks ~9 px
-        # at 112, too small for flow and detection; falling blocks mostly stay in view.
-        "distance": FRAMING * max(height, 2.0) / math.tan(math.radians(cfg.fovy) / 2)
-        * (float(rng.uniform(0.95, 1.05)) if jitter else 1.0),
-        "lookat_x": float(np.mean([o.pos[0] for o in objs])) + (float(rng.uniform(-0.05, 0.05)) * height if jitter else 0.0),
-        "lookat_y": float(np.mean([o.pos[1] for o in objs])),
-        "lookat_z": height / 2 + (float(rng.uniform(-0.05, 0.05)) * height if jitter else 0.0),
-        "stack_height": height,
-    }
+    camera = _sample_camera(rng, cfg, objs, z)
     return Scene(seed=seed, objects=objs, violation=violation, level=level, camera=camera, look=_sample_look(rng, cfg.look))
 
 
@@ -302,33 +408,280 @@ def scene_name(cfg: SimConfig, scene: Scene, index: int) -> str:
 # ---------------------------------------------------------------- textures and MJCF
 
 
-def make_texture(spec: dict[str, Any], size: int = 256) -> np.ndarray:
-    """A procedural RGB texture (tiles, noise, stripes, gradient); no image files shipped."""
-    rng = np.random.default_rng(spec["seed"])
-    a, b = np.array(spec["rgb1"]), np.array(spec["rgb2"])
+def _grid(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Texture coordinates (y, x) in [0, 1): one texture copy."""
     yy, xx = np.mgrid[0:size, 0:size] / size
-    n = spec["tiles"]
-    kind = spec["kind"]
-    if kind == "tiles":
-        t = ((np.floor(xx * n) + np.floor(yy * n)) % 2)[..., None]
-        grout = ((np.mod(xx * n, 1) < 0.04) | (np.mod(yy * n, 1) < 0.04))[..., None]
-        img = a * (1 - t) + b * t
-        img = np.where(grout, 0.8 * np.minimum(a, b), img)
-    elif kind == "stripes":
-        t = (0.5 + 0.5 * np.sin(2 * math.pi * (xx * n + 0.3 * np.sin(2 * math.pi * yy * 2))))[..., None]
-        img = a * (1 - t) + b * t
-    elif kind == "gradient":
-        t = yy[..., None]
-        img = a * (1 - t) + b * t
-    else:  # noise: a few octaves of smoothed random fields, tileable by wrapping
-        t = np.zeros((size, size))
-        for octave in range(4):
-            cells = 4 * 2**octave
-            grid = rng.uniform(size=(cells, cells))
-            up = np.kron(grid, np.ones((size // cells, size // cells)))
-            t += up / 2**octave
-        t = (t - t.min()) / (np.ptp(t) + 1e-9)
-        img = a * (1 - t[..., None]) + b * t[..., None]
+    return yy, xx
+
+
+def _mix(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Per pixel, colour ``a`` where t = 0 to ``b`` where t = 1."""
+    t = t[..., None]
+    return a * (1 - t) + b * t
+
+
+def _fractal(rng: np.random.Generator, size: int, low: float, beta: float = 1.0, aspect: float = 1.0) -> np.ndarray:
+    """Noise in [0, 1] with amplitude ~ frequency**-beta from ``low`` cycles per texture up.
+
+    White noise filtered in the Fourier domain is periodic, so a repeated texture
+    has no seams, and one field carries every scale at once: beta 2 is classic
+    turbulence (each octave half the amplitude of the one below), 1 equally
+    strong at every scale (grainy), 3 smooth swirls; aspect > 1 stretches it along x.
+    """
+    fy = np.fft.fftfreq(size)[:, None] * size
+    fx = np.fft.rfftfreq(size)[None, :] * size
+    f = np.hypot(fy, fx * aspect)
+    amp = np.where(f >= low, np.maximum(f, 1e-9) ** -beta, 0.0)
+    t = np.fft.irfft2(np.fft.rfft2(rng.standard_normal((size, size))) * amp, s=(size, size))
+    # A z-score clipped at 2.5 sigma, rather than min/max, so one extreme pixel
+    # does not squash the contrast of the whole field.
+    return np.clip(0.5 + t / (5 * t.std() + 1e-12), 0, 1)
+
+
+def _cells(rng: np.random.Generator, size: int, n: int, warp: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Periodic Worley cells: an n x n grid of jittered seed points.
+
+    Per pixel: distance to the nearest and second-nearest seed (in cell units)
+    and the nearest's index (0..n*n-1). ``warp`` bends the coordinates with
+    smooth noise (cell units), so that stones and slabs are not convex polygons.
+    Worked out at half the resolution and enlarged: the distances are smooth,
+    and textures are drawn per video, so the 4x saving shows in frames/s.
+    """
+    half = size // 2
+    seeds = rng.uniform(0.1, 0.9, (n * n, 2)).astype(np.float32)
+    y, x = ((np.mgrid[0:half, 0:half] + 0.5) * n / half).astype(np.float32)
+    if warp:
+        y += warp * (2 * _fractal(rng, half, 2, 2.5) - 1).astype(np.float32)
+        x += warp * (2 * _fractal(rng, half, 2, 2.5) - 1).astype(np.float32)
+    iy, ix = np.floor(y).astype(np.int32), np.floor(x).astype(np.int32)
+    fy, fx = y - iy, x - ix
+    d1 = np.full((half, half), np.inf, np.float32)
+    d2 = d1.copy()
+    ids = np.zeros((half, half), np.int32)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            idx = ((iy + dy) % n) * n + (ix + dx) % n
+            s = seeds[idx]
+            d = (fy - dy - s[..., 0]) ** 2 + (fx - dx - s[..., 1]) ** 2
+            nearer = d < d1
+            np.minimum(d2, d, out=d2)
+            d2[nearer] = d1[nearer]
+            ids[nearer] = idx[nearer]
+            d1[nearer] = d[nearer]
+
+    def grow(sq: np.ndarray) -> np.ndarray:
+        # Padded by wrapping, so the enlarged field stays periodic (no seam where copies meet).
+        big = cv2.resize(np.pad(np.sqrt(sq), 1, mode="wrap"), (size + 4, size + 4), interpolation=cv2.INTER_LINEAR)
+        return big[2:-2, 2:-2]
+
+    return grow(d1), grow(d2), ids.repeat(2, 0).repeat(2, 1)
+
+
+def _piece_colours(rng: np.random.Generator, ids: np.ndarray, count: int, a, b, spread: float) -> np.ndarray:
+    """Per pixel, the colour of its piece (stone, brick, slab): between a and b, own brightness and tint."""
+    tone = rng.uniform(size=count)
+    bright = rng.uniform(1 - spread, 1 + spread, count)
+    tint = rng.uniform(-0.02, 0.02, (count, 3))
+    colours = (a * (1 - tone[:, None]) + b * tone[:, None]) * bright[:, None] + tint
+    return colours[ids]
+
+
+def _paint_tiles(rng, a, b, n, size):
+    """A checkerboard of n x n tiles in a and b with darker grout (easy's floor)."""
+    yy, xx = _grid(size)
+    t = (np.floor(xx * n) + np.floor(yy * n)) % 2
+    grout = (np.mod(xx * n, 1) < 0.04) | (np.mod(yy * n, 1) < 0.04)
+    return np.where(grout[..., None], 0.8 * np.minimum(a, b), _mix(a, b, t))
+
+
+def _paint_stripes(rng, a, b, n, size):
+    """n soft wavy stripes from a to b."""
+    yy, xx = _grid(size)
+    return _mix(a, b, 0.5 + 0.5 * np.sin(2 * math.pi * (xx * n + 0.3 * np.sin(2 * math.pi * yy * 2))))
+
+
+def _paint_gradient(rng, a, b, n, size):
+    """A vertical ramp from a to b."""
+    yy, _ = _grid(size)
+    return _mix(a, b, yy)
+
+
+def _paint_noise(rng, a, b, n, size):
+    """A few octaves of blocky random fields, tileable by construction (easy's wall)."""
+    t = np.zeros((size, size))
+    for octave in range(4):
+        cells = 4 * 2**octave
+        grid = rng.uniform(size=(cells, cells))
+        t += np.kron(grid, np.ones((size // cells, size // cells))) / 2**octave
+    return _mix(a, b, (t - t.min()) / (np.ptp(t) + 1e-9))
+
+
+def _paint_marble(rng, a, b, n, size):
+    """Turbulent sine veins: the phase of a sine, bent by multi-scale noise; its zero crossings,
+    sharpened, are the veins. Integer frequencies keep it tileable.
+    """
+    yy, xx = _grid(size)
+    ky = int(rng.integers(-n, n + 1))
+    turb = _fractal(rng, size, 1, 2.0) - 0.5
+    phase = math.pi * (n * xx + ky * yy) + rng.uniform(6, 12) * turb
+    veins = (1 - np.abs(np.sin(phase))) ** rng.uniform(3, 12)
+    fine = (1 - np.abs(np.sin(2 * phase + 8 * (_fractal(rng, size, 4, 2.0) - 0.5)))) ** 30
+    cloud = _fractal(rng, size, 2, 2.0)
+    base = _mix(a, a * 0.85 + b * 0.15, cloud)
+    return _mix(base, b, np.clip(veins + 0.4 * fine, 0, 1))
+
+
+def _paint_wood(rng, a, b, n, size):
+    """Floorboards along x: growth rings (sharpened sines bent by slow noise, cut at another place
+    of the log for each board), streaky grain noise along x, dark seams between boards and at
+    one butt joint per board.
+    """
+    yy, xx = _grid(size)
+    boards = int(rng.integers(2, 6))
+    row = np.floor(yy * boards).astype(int)
+    bend = _fractal(rng, size, 1, 2.5, aspect=3.0)
+    phase = 2 * math.pi * (n * yy + rng.uniform(0, 1, boards)[row] * n + rng.uniform(2, 5) * bend)
+    rings = (0.5 + 0.5 * np.sin(phase)) ** 3
+    grain = _fractal(rng, size, 2, 1.2, aspect=12.0)
+    t = np.clip(0.55 * rings + 0.45 * grain, 0, 1)
+    img = _mix(a, b, t) * rng.uniform(0.85, 1.15, boards)[row][..., None]
+    joint = np.mod(xx - rng.uniform(0, 1, boards)[row], 1.0) < 0.004
+    seam = (np.mod(yy * boards, 1) < 0.012 * boards) | joint
+    return np.where(seam[..., None], b * 0.5, img)
+
+
+def _paint_gravel(rng, a, b, n, size):
+    """Pebbles at two scales: large ones over a bed of smaller, each pebble its own colour, lit at
+    its centre and dark where two meet; sand noise on top.
+    """
+    layers = []
+    for cells in (n, 2 * n):
+        d1, d2, ids = _cells(rng, size, cells, warp=0.35)
+        colour = _piece_colours(rng, ids, cells * cells, a, b, 0.18)
+        dome = np.clip(1.1 - 0.5 * d1, 0.6, 1.1)
+        edge = np.clip((d2 - d1) / 0.25, 0, 1)
+        layers.append((colour * (dome * (0.35 + 0.65 * edge))[..., None], edge))
+    (big, big_edge), (small, _) = layers
+    img = _mix(small * 0.75, big, np.clip(big_edge * 3, 0, 1))
+    return img * (0.85 + 0.3 * _fractal(rng, size, size / 8, 0.5))[..., None]
+
+
+def _paint_fabric(rng, a, b, n, size):
+    """Woven threads: warp (colour a) and weft (colour b) pass over each other in a plain or twill
+    pattern; each thread its own shade; mottling at several scales.
+    """
+    k = int(rng.integers(1, 4))  # 1: plain weave; 2, 3: twill (diagonal ribs)
+    n -= n % (2 * k)  # whole weave repeats per texture copy, so copies join without a seam
+    yy, xx = _grid(size)
+    u, v = xx * n, yy * n
+    i, j = np.floor(u).astype(int), np.floor(v).astype(int)
+    over = (i + j) % (2 * k) < k
+    warp_shade, weft_shade = rng.uniform(0.85, 1.15, n), rng.uniform(0.85, 1.15, n)
+    bulge = np.where(over, np.sin(math.pi * (u - i)), np.sin(math.pi * (v - j)))
+    colour = np.where(over[..., None], a * warp_shade[i % n][..., None], b * weft_shade[j % n][..., None])
+    mottle = 0.5 * _fractal(rng, size, 1, 2.5) + 0.5 * _fractal(rng, size, 8, 1.5)
+    return colour * ((0.55 + 0.45 * bulge) * (0.8 + 0.4 * mottle))[..., None]
+
+
+def _paint_brick(rng, a, b, n, size):
+    """Running bond: n rows (even, to tile), every other row shifted half a brick; each brick its
+    own colour and surface noise; mortar (colour b) between.
+    """
+    rows = 2 * (n // 2)
+    cols = max(2, rows // 2 + int(rng.integers(-1, 2)))
+    yy, xx = _grid(size)
+    r = np.floor(yy * rows).astype(int)
+    u = xx * cols + 0.5 * (r % 2)
+    c = np.floor(u).astype(int) % cols
+    colour = _piece_colours(rng, r * cols + c, rows * cols, a, a * 0.7, 0.12)
+    surface = _fractal(rng, size, 4, 1.5)
+    width = rng.uniform(0.006, 0.014)  # mortar joint, in texture widths
+    mortar = (np.mod(yy * rows, 1) < width * rows) | (np.mod(u, 1) < width * cols)
+    return np.where(mortar[..., None], b * (0.9 + 0.2 * surface)[..., None], colour * (0.8 + 0.4 * surface)[..., None])
+
+
+def _paint_terrazzo(rng, a, b, n, size):
+    """Stone chips of several sizes and colours set in a speckled cement (colour a)."""
+    img = _mix(a, a * 0.9, _fractal(rng, size, 8, 0.7))
+    for cells in (n, 2 * n):
+        d1, _, ids = _cells(rng, size, cells, warp=0.3)
+        chip = d1 < rng.uniform(0.15, 0.42, cells * cells)[ids]
+        dark = np.clip(b * 0.45, 0, 1)
+        colour = _piece_colours(rng, ids, cells * cells, b, dark, 0.2)
+        img = np.where(chip[..., None], colour, img)
+    return img
+
+
+def _paint_concrete(rng, a, b, n, size):
+    """Cast concrete: grey mottling at every scale, slow stains, small dark pores, and the seams of
+    the formwork panels (n // 4 + 1 across).
+    """
+    yy, xx = _grid(size)
+    t = 0.6 * _fractal(rng, size, 1, 1.5) + 0.4 * _fractal(rng, size, 1, 2.5)
+    img = _mix(a, b, t)
+    pores = _fractal(rng, size, size / 10, 0.3) < 0.12
+    panels = n // 4 + 1
+    seam = (np.mod(xx * panels, 1) < 0.004 * panels) | (np.mod(yy * panels, 1) < 0.004 * panels)
+    return img * np.where(pores | seam, 0.6, 1.0)[..., None]
+
+
+def _paint_flagstone(rng, a, b, n, size):
+    """Irregular stone slabs (n x n cells, warped), each its own colour, with a fine stone surface
+    and recessed grout (colour b) between them.
+    """
+    d1, d2, ids = _cells(rng, size, n, warp=0.3)
+    colour = _piece_colours(rng, ids, n * n, a, a * 0.75, 0.15)
+    surface = 0.6 * _fractal(rng, size, 3, 1.6) + 0.4 * _fractal(rng, size, size / 16, 0.5)
+    slab = colour * (0.75 + 0.5 * surface)[..., None]
+    return _mix(b, slab, np.clip((d2 - d1) / 0.06, 0, 1))
+
+
+HSVBox = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+
+
+@dataclass(frozen=True)
+class TextureFamily:
+    """How one kind of floor or wall texture is painted and what its randomised parameters span."""
+
+    paint: Callable[[np.random.Generator, np.ndarray, np.ndarray, int, int], np.ndarray]
+    tiles: tuple[int, int] = (3, 12)  # the family's count per texture copy (tiles, veins, rings, cells, threads, rows)
+    colours: tuple[HSVBox, HSVBox] | None = None  # (hue, sat, value) boxes of rgb1 and rgb2; None: a muted pair
+    swap: float = 0.0  # chance of swapping rgb1 and rgb2 (dark marble with light veins)
+    span: tuple[float, float] = (4.0, 10.0)  # world units one texture copy covers
+    gloss: float = 0.3  # specular and shininess of the surface: polished stone shines, fabric does not
+
+
+TEXTURE_FAMILIES: dict[str, TextureFamily] = {
+    "tiles": TextureFamily(_paint_tiles),
+    "noise": TextureFamily(_paint_noise),
+    "stripes": TextureFamily(_paint_stripes),
+    "gradient": TextureFamily(_paint_gradient, span=(20, 40)),  # cannot tile: one copy spans the room
+    # colours: (hue, saturation, value) ranges of rgb1, then of rgb2.
+    "marble": TextureFamily(_paint_marble, tiles=(1, 4), span=(3, 8), gloss=0.6, swap=0.3,
+                            colours=(((0.05, 0.6), (0, 0.1), (0.7, 0.95)), ((0, 0.6), (0, 0.25), (0.15, 0.5)))),
+    "wood": TextureFamily(_paint_wood, tiles=(6, 20), span=(3, 7), gloss=0.35,
+                          colours=(((0.05, 0.1), (0.3, 0.6), (0.45, 0.85)), ((0.03, 0.08), (0.4, 0.7), (0.2, 0.45)))),
+    "gravel": TextureFamily(_paint_gravel, tiles=(6, 14), span=(1.5, 4), gloss=0.1,
+                            colours=(((0.05, 0.15), (0.05, 0.3), (0.45, 0.8)), ((0, 0.6), (0, 0.15), (0.25, 0.5)))),
+    "fabric": TextureFamily(_paint_fabric, tiles=(24, 80), span=(1.5, 4), gloss=0.05,
+                            colours=(((0, 1), (0.1, 0.45), (0.3, 0.75)), ((0, 1), (0.1, 0.45), (0.25, 0.7)))),
+    "brick": TextureFamily(_paint_brick, tiles=(6, 18), span=(3, 6), gloss=0.1,
+                           colours=(((0, 0.07), (0.35, 0.6), (0.35, 0.7)), ((0.05, 0.15), (0, 0.12), (0.55, 0.8)))),
+    "terrazzo": TextureFamily(_paint_terrazzo, tiles=(8, 20), span=(2, 5), gloss=0.5,
+                              colours=(((0, 1), (0, 0.12), (0.6, 0.9)), ((0, 1), (0.1, 0.4), (0.25, 0.7)))),
+    "concrete": TextureFamily(_paint_concrete, tiles=(2, 12), span=(4, 10), gloss=0.15,
+                              colours=(((0.05, 0.6), (0, 0.06), (0.5, 0.75)), ((0.05, 0.6), (0, 0.08), (0.3, 0.5)))),
+    "flagstone": TextureFamily(_paint_flagstone, tiles=(3, 7), span=(4, 9), gloss=0.2,
+                               colours=(((0.05, 0.6), (0.03, 0.15), (0.35, 0.65)), ((0.05, 0.15), (0, 0.1), (0.2, 0.4)))),
+}
+RANDOM_TEXTURE_SIZE = 384  # pixels of a randomised look's textures: 256 aliases fabric threads and pores, 512 costs frames/s
+
+
+def make_texture(spec: dict[str, Any]) -> np.ndarray:
+    """A procedural RGB texture of family ``spec["kind"]`` (see TEXTURE_FAMILIES); no image files shipped."""
+    rng = np.random.default_rng(spec["seed"])
+    size = spec.get("size", 256)
+    img = TEXTURE_FAMILIES[spec["kind"]].paint(rng, np.array(spec["rgb1"]), np.array(spec["rgb2"]), spec["tiles"], size)
     img = img + rng.normal(0, 0.015, img.shape)  # a little grain, so surfaces are not flat colour
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
@@ -350,6 +703,40 @@ def _camera_pose(cam: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndar
     return pos, right, up
 
 
+def _surface(spec: dict[str, Any], easy_repeat: int | None) -> str:
+    """Material attributes that scale a texture on its surface and set how much it shines.
+
+    Easy's textures repeat ``easy_repeat`` times over each geom (stretched on
+    the walls, kept as they were); randomised ones cover ``span`` world units
+    on every surface, so bricks and planks keep their proportions and size.
+    """
+    if easy_repeat is not None:
+        return f'texrepeat="{easy_repeat} {easy_repeat}"'
+    # With texuniform, MuJoCo repeats a 2d texture texrepeat times per 2 world units.
+    r = 2 / spec["span"]
+    return f'texrepeat="{r:.6g} {r:.6g}" texuniform="true" specular="{spec["gloss"]}" shininess="{spec["gloss"]}"'
+
+
+def _wall_faces(cx: float, wall: float) -> str:
+    """Visual planes on the walls' inner faces, which randomised looks show instead of the wall boxes.
+
+    The boxes stay for collisions but hidden (group 3); the faces collide with
+    nothing and are drawn as decoration (``Simulation.update_scene``), which
+    MuJoCo never lets cast shadows, so a key light from behind or the side does
+    not leave the stack in the walls' shadow. A plane also maps a texuniform
+    texture upright, where the back box (thin along y) would stretch it down its height.
+    """
+    t = 0.05  # the boxes' half thickness: the faces lie on their inner surfaces
+    faces = [("back", (cx, wall - t, wall), "1 0 0 0 0 1"),
+             ("left", (cx - wall * 1.5 + t, 0, wall), "0 1 0 0 0 1"),
+             ("right", (cx + wall * 1.5 - t, 0, wall), "0 -1 0 0 0 1")]
+    return "\n    ".join(
+        f'<geom name="face_{name}" type="plane" pos="{_vec(p)}" xyaxes="{axes}" size="{wall * 4:.4g} {wall:.4g} 1" '
+        'material="wall" contype="0" conaffinity="0"/>'
+        for name, p, axes in faces
+    )
+
+
 def build_mjcf(cfg: SimConfig, scene: Scene) -> tuple[str, dict[str, bytes]]:
     """The MJCF model of a scene and its texture assets."""
     cam = scene.camera
@@ -360,12 +747,16 @@ def build_mjcf(cfg: SimConfig, scene: Scene) -> tuple[str, dict[str, bytes]]:
         "floor.png": encode_png(make_texture(scene.look["floor"])),
         "wall.png": encode_png(make_texture(scene.look["wall"])),
     }
-    amb = scene.look["ambient"]
+    white = [1.0, 1.0, 1.0]  # easy's lights carry no colour
+    amb = scene.look["ambient"] * np.array(scene.look.get("ambient_colour", white))
     lights = "\n".join(
         f'<light directional="true" castshadow="{str(li["shadow"]).lower()}" pos="0 0 20" dir="{_vec(li["dir"])}" '
-        f'diffuse="{_vec([li["diffuse"]] * 3)}" specular="0.1 0.1 0.1"/>'
+        f'diffuse="{_vec(li["diffuse"] * np.array(li.get("colour", white)))}" specular="0.1 0.1 0.1"/>'
         for li in scene.look["lights"]
     )
+    easy = cfg.look == "easy"
+    hidden, faces = ("", "") if easy else (' group="3"', _wall_faces(cx, wall))
+
     bodies = []
     for i, o in enumerate(scene.objects, start=1):
         half_yaw = o.yaw / 2
@@ -388,21 +779,22 @@ def build_mjcf(cfg: SimConfig, scene: Scene) -> tuple[str, dict[str, bytes]]:
   <visual>
     <global offwidth="{cfg.size}" offheight="{cfg.size}"/>
     <quality shadowsize="2048"/>
-    <headlight active="1" ambient="{_vec([amb] * 3)}" diffuse="0 0 0" specular="0 0 0"/>
+    <headlight active="1" ambient="{_vec(amb)}" diffuse="0 0 0" specular="0 0 0"/>
   </visual>
   <asset>
     <texture name="floor" type="2d" file="floor.png"/>
     <texture name="wall" type="2d" file="wall.png"/>
-    <material name="floor" texture="floor" texrepeat="6 6" reflectance="0"/>
-    <material name="wall" texture="wall" texrepeat="3 3" reflectance="0"/>
+    <material name="floor" texture="floor" {_surface(scene.look["floor"], 6 if easy else None)} reflectance="0"/>
+    <material name="wall" texture="wall" {_surface(scene.look["wall"], 3 if easy else None)} reflectance="0"/>
     <material name="object" specular="0.3" shininess="0.3"/>
   </asset>
   <worldbody>
     {lights}
     <geom name="floor" type="plane" size="{wall * 4:.4g} {wall * 4:.4g} 0.1" material="floor"/>
-    <geom name="wall_back" type="box" pos="{cx:.4g} {wall:.4g} {wall:.4g}" size="{wall * 4:.4g} 0.05 {wall:.4g}" material="wall"/>
-    <geom name="wall_left" type="box" pos="{cx - wall * 1.5:.4g} 0 {wall:.4g}" size="0.05 {wall * 4:.4g} {wall:.4g}" material="wall"/>
-    <geom name="wall_right" type="box" pos="{cx + wall * 1.5:.4g} 0 {wall:.4g}" size="0.05 {wall * 4:.4g} {wall:.4g}" material="wall"/>
+    <geom name="wall_back" type="box" pos="{cx:.4g} {wall:.4g} {wall:.4g}" size="{wall * 4:.4g} 0.05 {wall:.4g}" material="wall"{hidden}/>
+    <geom name="wall_left" type="box" pos="{cx - wall * 1.5:.4g} 0 {wall:.4g}" size="0.05 {wall * 4:.4g} {wall:.4g}" material="wall"{hidden}/>
+    <geom name="wall_right" type="box" pos="{cx + wall * 1.5:.4g} 0 {wall:.4g}" size="0.05 {wall * 4:.4g} {wall:.4g}" material="wall"{hidden}/>
+    {faces}
     <camera name="cam" pos="{_vec(pos)}" xyaxes="{_vec(right)} {_vec(up)}" fovy="{cam['fovy']}"/>
     {chr(10).join(bodies)}
   </worldbody>
@@ -437,20 +829,33 @@ class Simulation:
         self.geom_ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"obj{i}") for i in range(1, n + 1)]
         self.body_ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"obj{i}") for i in range(1, n + 1)]
         self.cam_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "cam")
+        self.face_ids = {mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"face_{w}")
+                         for w in ("back", "left", "right")} - {-1}
         mujoco.mj_forward(self.model, self.data)
+
+    def update_scene(self) -> None:
+        """The renderer's scene from the camera, with the wall faces (randomised looks) as shadowless decoration."""
+        self.renderer.update_scene(self.data, camera=self.cam_id)
+        if not self.face_ids:
+            return
+        scene = self.renderer.scene
+        for i in range(scene.ngeom):
+            g = scene.geoms[i]
+            if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and g.objid in self.face_ids:
+                g.category = mujoco.mjtCatBit.mjCAT_DECOR
 
     def step_frame(self) -> None:
         mujoco.mj_step(self.model, self.data, nstep=self.cfg.steps_per_frame)
 
     def render_rgb(self) -> np.ndarray:
-        self.renderer.update_scene(self.data, camera=self.cam_id)
+        self.update_scene()
         return self.renderer.render().copy()
 
     def render_ids(self) -> np.ndarray:
         """Per pixel, the index (0-based) of the visible object, -1 for background."""
         self.renderer.enable_segmentation_rendering()
         try:
-            self.renderer.update_scene(self.data, camera=self.cam_id)
+            self.update_scene()
             seg = self.renderer.render()
         finally:
             self.renderer.disable_segmentation_rendering()

@@ -133,6 +133,16 @@ def cmd_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from opa.checkpoint import export_model
+
+    r = export_model(args.run, args.out, half=args.half)
+    print(f"{r['out']}: the {r['method']} model in {r['dtype']}, {r['bytes'] / 1e6:.1f} MB (from {r['checkpoint']}, "
+          f"{r['checkpoint_bytes'] / 1e6:.1f} MB with the optimiser state); opa predict, opa evaluate and "
+          f"Predictor.from_checkpoint read it")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from opa.report import build_report
 
@@ -146,7 +156,10 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
 
     cfg = _resolve(QuickstartConfig, args)
     result = quickstart(args.out, cfg, log=lambda m: print(m, file=sys.stderr))
+    print(f"test split of {Path(args.out) / 'data'} (the training look):")
     print(format_table(result["report"], markdown=False))
+    print(f"\n{Path(args.out) / 'data-unseen'} (a look training never saw):")
+    print(format_table(result["unseen_report"], markdown=False))
     print(f"report: {result['page']}")
     return 0
 
@@ -205,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", type=Path, metavar="DATA", help="dataset folder with labels/pseudo_*.json")
     p.add_argument("--out", type=Path, default=Path("runs/opa"), help="run folder (default runs/opa)")
     p.add_argument("--segmenter", type=Path, default=None,
-                   help="segmenter.pt from opa pretrain-seg (default: pre-train one first into OUT/pretrain-seg)")
+                   help="segmenter.pt from opa pretrain-seg, or its --out folder (default: pre-train one first "
+                        "into OUT/pretrain-seg)")
     p.add_argument("--resume", action="store_true", help="continue the run in OUT from its last checkpoint")
     # dest is not "model": that is the config's model section, which flag_overrides would read.
     p.add_argument("--model", dest="model_name", choices=["opa", "opa-oracle", "nofactor", "nofactor-gt"], default=None,
@@ -221,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "by default: 112 px, input frame 4, stride 2, 3 predicted) and write one table "
                                    "(Markdown + JSON) with figures.")
     p.add_argument("data", type=Path, metavar="DATA", help="dataset folder")
-    p.add_argument("--checkpoint", type=Path, required=True, help="checkpoint file or run folder (opa train --out)")
+    p.add_argument("--checkpoint", type=Path, required=True, help="checkpoint file, run folder (opa train --out) or file of opa export")
     p.add_argument("--baselines", default="copy-last",
                    help="comma-separated: copy-last, NAME=CHECKPOINT, or a method name found as a run folder "
                         "beside the checkpoint's (default copy-last)")
@@ -234,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("predict", help="predict K future frames and objects from an image or video",
                        description="From an image (or a video's frame) predict K frames: PNGs, a GIF and "
                                    "objects.json (per step, per object: box, score, RLE mask).")
-    p.add_argument("checkpoint", type=Path, metavar="CKPT", help="checkpoint file or run folder")
+    p.add_argument("checkpoint", type=Path, metavar="CKPT", help="checkpoint file, run folder, or file of opa export")
     p.add_argument("input", type=Path, metavar="INPUT", help="image, video file, or a dataset video folder")
     p.add_argument("--steps", type=int, default=3, help="frames to predict (default 3)")
     p.add_argument("--frame", type=int, default=0, help="for a video: the input frame (default 0)")
@@ -243,6 +257,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="for a video: show the real future beside the prediction in the GIF")
     p.add_argument("--out", type=Path, default=Path("prediction"), help="output folder (default prediction)")
     p.set_defaults(func=cmd_predict, overrides=[])
+
+    p = sub.add_parser("export", help="write a run's model for predicting: weights and config, no optimiser state",
+                       description="Write the model of a training run (its best, else last, checkpoint) as one "
+                                   "file that opa predict, opa evaluate and Predictor.from_checkpoint read: the "
+                                   "weights and the config, without the optimiser state.")
+    p.add_argument("run", type=Path, metavar="RUN", help="run folder (opa train --out) or checkpoint file")
+    p.add_argument("--out", type=Path, default=None, help="file to write (default RUN/model.pt)")
+    p.add_argument("--half", action="store_true", help="store the weights in float16: half the size "
+                                                        "(loaded back into float32)")
+    p.set_defaults(func=cmd_export, overrides=[])
 
     p = sub.add_parser("report", help="one HTML page for a run: config, metrics, curves, figures",
                        description="Gather a training run's outputs (evaluation, logs, pseudo labels, segmenter) "
@@ -287,8 +311,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"opa {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"opa {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
-        return 130
+        return _interrupted(args)
+    except SystemExit as err:
+        # Lightning answers Ctrl-C during fit with its own line and sys.exit(1): say how to go on.
+        if isinstance(err.__context__, KeyboardInterrupt):
+            return _interrupted(args)
+        raise
+
+
+def _interrupted(args: argparse.Namespace) -> int:
+    if args.command == "train" and not args.resume:
+        hint = (f"add --resume to the same command to continue from the last checkpoint "
+                f"({args.out / 'checkpoints' / 'last.ckpt'}, written each epoch)")
+    elif args.command == "train":
+        hint = "run the same command again to continue from the last checkpoint"
+    else:
+        hint = "run the same command again to resume"
+    print(f"opa {args.command}: interrupted; {hint}", file=sys.stderr)
+    return 130
 
 
 if __name__ == "__main__":

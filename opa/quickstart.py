@@ -7,7 +7,14 @@ Stages, each skipped (or resumed) when its output is already there:
 3. pre-train the segmenter on the pseudo labels      -> OUT/runs/pretrain-seg
 4. train OPA, OPA-oracle, no-factor, no-factor-GT    -> OUT/runs/<method>
 5. evaluate them with copy-last on the test split    -> OUT/runs/opa/eval-test
-6. write the report                                  -> OUT/report.html
+6. simulate a test set in a look training never saw  -> OUT/data-unseen
+7. evaluate them there too                           -> OUT/runs/opa/eval-unseen
+8. write the report                                  -> OUT/report.html
+
+Training videos have the ``hard`` look (textures, lights and camera varied per
+video), and the second test set the ``unseen`` look, whose textures, lights and
+camera poses the hard look never draws: the number that says whether a model
+works on videos unlike its training set.
 
 Every training stage is bounded in wall time (``*_minutes``), so the total is
 predictable on a 2-core CPU; ``configs/quickstart.yaml`` holds the same
@@ -33,7 +40,7 @@ from opa.generator import GeneratorConfig
 from opa.pseudo_labels import PseudoLabelConfig
 from opa.segmenter import SegmenterConfig
 from opa.training.pretrain_seg import PretrainSegConfig
-from opa.training.train import OptimConfig, TrainConfig
+from opa.training.train import OptimConfig, StagedConfig, TrainConfig
 
 _SEG = SegmenterConfig(backbone="resnet18", init="none", image_size=112)
 
@@ -47,13 +54,16 @@ def _train_defaults() -> TrainConfig:
         clips=ClipConfig(size=112, starts="random", stride=2, context=1, horizon=3),
         val_clips=ClipConfig(size=112, starts="fixed", start=4, stride=2, context=1, horizon=3),
         optim=OptimConfig(lr_dynamics=1e-3, lr_generator=1e-3, lr_segmenter=1e-4, decay=0.99),
+        schedule="staged", staged=StagedConfig(share=0.7, batch_size=16, epoch_steps=200),
         max_epochs=200, batch_size=4, log_images=4, accelerator="cpu")
 
 
 @dataclass
 class QuickstartConfig:
     simulate: SimConfig = field(default_factory=lambda: SimConfig(videos=80, frames=16, workers=2, seed=0,
-                                                                  splits="0.7,0.1,0.2"))
+                                                                  splits="0.7,0.1,0.2", look="hard"))
+    unseen: SimConfig = field(default_factory=lambda: SimConfig(videos=16, frames=16, workers=2, seed=1000,
+                                                                splits="0,0,1", look="unseen"))
     pseudo_label: PseudoLabelConfig = field(default_factory=PseudoLabelConfig)
     pretrain: PretrainSegConfig = field(default_factory=lambda: PretrainSegConfig(
         segmenter=_SEG, steps=150, batch_size=4, lr=3e-4, warmup_steps=30, val_every=75, viz=4,
@@ -91,7 +101,7 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
         if b not in METHODS or b == "opa":
             raise ValueError(f"quickstart baselines: {b!r} is not one of {[m for m in METHODS if m != 'opa']}")
     methods = ["opa", *baselines]
-    n_stages = 5 + len(methods)
+    n_stages = 7 + len(methods)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     state_file = out / "quickstart.json"
@@ -144,26 +154,35 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
         timed(f"train_{method}", lambda: train(data, run, tcfg, segmenter=seg, resume=resume, log=log))
         trained_now = True
 
-    ev_out = runs / "opa" / f"eval-{cfg.evaluate.split}"
-    _stage(log, 4 + len(methods), n_stages, f"evaluate on the {cfg.evaluate.split} split -> {ev_out}", t0)
     wanted = ["opa", "copy-last", *baselines]
-    stale = True
-    if (ev_out / "metrics.json").is_file() and (ev_out / "config.yaml").is_file() and not trained_now:
-        report = read_json(ev_out / "metrics.json")
-        same_cfg = config_lib.to_dict(config_lib.load(EvalConfig, ev_out / "config.yaml")) == config_lib.to_dict(
-            cfg.evaluate)
-        stale = list(report["models"]) != wanted or not same_cfg
-    if not stale:
-        log(f"{ev_out / 'metrics.json'}: done already")
-    else:
-        result = timed("evaluate", lambda: evaluate_run(data, runs / "opa", ["copy-last", *baselines], ev_out,
-                                                        cfg.evaluate, log=log))
-        report = result["report"]
+
+    def evaluate_on(name: str, where: Path, ev_out: Path, step: int) -> dict[str, Any]:
+        _stage(log, step, n_stages, f"evaluate on {where.name}'s {cfg.evaluate.split} split -> {ev_out}", t0)
+        if (ev_out / "metrics.json").is_file() and (ev_out / "config.yaml").is_file() and not trained_now:
+            report = read_json(ev_out / "metrics.json")
+            same_cfg = config_lib.to_dict(config_lib.load(EvalConfig, ev_out / "config.yaml")) == \
+                config_lib.to_dict(cfg.evaluate)
+            if list(report["models"]) == wanted and same_cfg:
+                log(f"{ev_out / 'metrics.json'}: done already")
+                return report
+        result = timed(f"evaluate_{name}", lambda: evaluate_run(where, runs / "opa", ["copy-last", *baselines],
+                                                                ev_out, cfg.evaluate, log=log))
+        return result["report"]
+
+    ev_out = runs / "opa" / f"eval-{cfg.evaluate.split}"
+    report = evaluate_on("test", data, ev_out, 4 + len(methods))
+    unseen = out / "data-unseen"
+    _stage(log, 5 + len(methods), n_stages, f"simulate {cfg.unseen.videos} videos of the {cfg.unseen.look} look "
+           f"-> {unseen}", t0)
+    timed("simulate_unseen", lambda: simulate(cfg.unseen, unseen, log=log))
+    unseen_report = evaluate_on("unseen", unseen, runs / "opa" / "eval-unseen", 6 + len(methods))
 
     _stage(log, n_stages, n_stages, f"report -> {out / 'report.html'}", t0)
     page = timed("report", lambda: build_report(runs / "opa", out / "report.html"))
     shutil.copyfile(ev_out / "metrics.md", out / "metrics.md")
+    shutil.copyfile(runs / "opa" / "eval-unseen" / "metrics.md", out / "metrics-unseen.md")
     total = time.perf_counter() - t0
     save_state(total)
     log(f"quickstart finished in {total / 60:.1f} min: {page}")
-    return {"report": report, "page": str(page), "timings_s": timings, "seconds": total}
+    return {"report": report, "unseen_report": unseen_report, "page": str(page), "timings_s": timings,
+            "seconds": total}

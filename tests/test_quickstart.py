@@ -15,6 +15,8 @@ TINY = [
     f"train.model.segmenter={TINY_SEG}", "train.model.generator.hourglass_features=8", "train.model.entities=3",
     "train.clips.size=64", "train.val_clips.size=64", "train.max_steps=2", "train.batch_size=2",
     "evaluate.clips.size=64", "evaluate.samples=1", "pseudo_label_viz=1",
+    "unseen.videos=2", "unseen.frames=12", "unseen.size=64", "unseen.max_height=3", "unseen.workers=1",
+    "train.staged.epoch_steps=2", "train.staged.batch_size=2",
 ]
 
 
@@ -25,8 +27,12 @@ def test_quickstart_runs_every_stage_then_skips_them(tmp_path, capsys):
     for stage in ("simulate", "pseudo-label", "pre-train the segmenter", "train opa ", "train opa-oracle",
                   "train nofactor ", "train nofactor-gt", "evaluate", "report"):
         assert stage in first.err, stage
-    report = json.loads((out / "runs" / "opa" / "eval-test" / "metrics.json").read_text())
-    assert list(report["models"]) == ["opa", "copy-last", "opa-oracle", "nofactor", "nofactor-gt"]
+    for ev in ("eval-test", "eval-unseen"):  # the training look's test split, and a look never trained on
+        report = json.loads((out / "runs" / "opa" / ev / "metrics.json").read_text())
+        assert list(report["models"]) == ["opa", "copy-last", "opa-oracle", "nofactor", "nofactor-gt"]
+    assert json.loads((out / "data-unseen" / "manifest.json").read_text())["videos"][0]["name"].startswith("blocks-unseen")
+    assert (out / "runs" / "opa" / "cache").is_dir()  # OPA trained staged
+    assert "a look training never saw" in first.out
     assert (out / "report.html").is_file() and "copy-last" in (out / "metrics.md").read_text()
     assert "nofactor-gt" in first.out  # the table is printed
     cfg = config_lib.load(QuickstartConfig, out / "quickstart.yaml")
@@ -34,5 +40,5 @@ def test_quickstart_runs_every_stage_then_skips_them(tmp_path, capsys):
 
     assert main(["quickstart", "--out", str(out), *TINY]) == 0
     again = capsys.readouterr().err
-    assert again.count("done already") == 6  # segmenter, four trainings, evaluation
+    assert again.count("done already") == 7  # segmenter, four trainings, two evaluations
     assert "already complete" in again  # simulation resumed, nothing re-rendered

@@ -327,6 +327,16 @@ def metric_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
             d = 6 if m in ("mse", "lpips") else (2 if m == "psnr" else 4)
             cell = lambda s: f"{fmt(s['mean'], d)} ± {fmt(s['stderr'], d)}"  # noqa: E731
             rows.append([name, m.upper()] + [cell(s) for s in v[m]["per_step"]] + [cell(v[m])])
+    # The number that says whether a predictor is worth using: its MSE over copying the input frame's,
+    # on the same clips of the same run (below 1 beats it).
+    base = models.get("copy-last", {}).get("mse")
+    if base is not None:
+        for name, v in models.items():
+            if name != "copy-last" and "mse" in v:
+                ratio = lambda a, b: fmt(a["mean"] / b["mean"] if b["mean"] else None, 3)  # noqa: E731
+                rows.append([name, "MSE / copy-last"] + [ratio(a, b) for a, b in zip(v["mse"]["per_step"],
+                                                                                   base["per_step"])]
+                            + [ratio(v["mse"], base)])
     return head, rows
 
 

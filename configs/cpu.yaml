@@ -3,13 +3,18 @@
 # Staged: the segmenter's outputs on every 2nd frame are cached, D and G take thousands of
 # cheap steps on them (70% of the wall time, the caching included), then joint training.
 schedule: staged
-staged: {share: 0.7, batch_size: 16, epoch_steps: 200}
+staged: {share: 0.7, epoch_steps: 50}
 model:
   segmenter: {backbone: resnet18, init: none, image_size: 112}
   dynamics: {latent: 64, hidden: 64, layers: 4}
   # F also sees the input pixels under each box (a residual on them): measured on 200 videos,
   # it beats copy-last at every step in 15 minutes; features alone lose at step 1.
-  generator: {hourglass_features: 32, hourglass_depth: 2, appearance: features+pixels}
+  # F corrects a 56 px crop of the object (a 14 px one blurs it before it moves), the refiner leaves the
+  # copied background alone, and G copies from the last real frame: measured on the quickstart's data
+  # (README), each lowered MSE / copy-last on the look training never saw.
+  generator: {hourglass_features: 32, hourglass_depth: 2, appearance: features+pixels, pixel_size: 56,
+              refine_background: false}
+  copy_from: input
   entities: 6
   association: nearest
   loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 1.0, con_patch: 0.01, seg_frames: first}

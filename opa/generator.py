@@ -36,6 +36,12 @@ class GeneratorConfig:
     appearance: Literal["features", "features+pixels"] = option(
         "features", "what F decodes: the patch features (the paper), or the features beside the input frame's "
         "pixels under the entity's box, as a residual on them (G then starts as copy-last)")
+    pixel_size: int = option(
+        0, "features+pixels: the resolution of the pixel crop F corrects and G pastes; 0 = the patch size (14). "
+        "A 14 px patch pasted into a 50 px box is a blur before anything moves: 56 keeps the object's detail")
+    refine_background: bool = option(
+        True, "the refinement network may change every pixel (the paper); false: it only changes pixels that "
+        "are not background copied from the input (1 - M_back), so the background stays an exact copy")
 
 
 def paste(patch: torch.Tensor, boxes: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -78,9 +84,15 @@ class FeatureToPixels(nn.Module):
             nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, f: torch.Tensor, pixels: torch.Tensor | None = None) -> torch.Tensor:
+        """RGB patches from features (M, C, P, P); with pixels (M, 3, Q, Q), Q >= P, at Q x Q."""
         if not self.uses_pixels:
             return torch.sigmoid(self.net(f))
-        return torch.sigmoid(torch.logit(pixels.clamp(1e-3, 1 - 1e-3)) + self.net(torch.cat([f, pixels], 1)))
+        p = f.shape[-1]
+        small = pixels if pixels.shape[-1] == p else F.interpolate(pixels, size=(p, p), mode="area")
+        correction = self.net(torch.cat([f, small], 1))
+        if pixels.shape[-1] != p:
+            correction = F.interpolate(correction, size=pixels.shape[-2:], mode="bilinear", align_corners=False)
+        return torch.sigmoid(torch.logit(pixels.clamp(1e-3, 1 - 1e-3)) + correction)
 
 
 def crop(image: torch.Tensor, boxes: torch.Tensor, patch: int) -> torch.Tensor:
@@ -152,7 +164,8 @@ class Generator(nn.Module):
         v = valid.float()[:, :, None, None, None]
         m_seg = paste(seg_masks.flatten(0, 1)[:, None], seg_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
         m_dyn = paste(dyn_masks.flatten(0, 1)[:, None], dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
-        pixels = crop(image, seg_boxes, dyn_feats.shape[-1]) if self.to_pixels.uses_pixels else None
+        pixels = (crop(image, seg_boxes, self.cfg.pixel_size or dyn_feats.shape[-1])
+                  if self.to_pixels.uses_pixels else None)
         rgb = self.to_pixels(dyn_feats.flatten(0, 1), pixels)  # F(f_dyn), (B*N, 3, P, P)
         obj = paste(rgb, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
         weight = _normalise(m_dyn)
@@ -163,6 +176,11 @@ class Generator(nn.Module):
         m_synth = (1 - m_back - m_dyn_sum).clamp(0, 1)  # Eq. 8
         i_synth = m_synth * torch.sigmoid(self.psi(torch.cat([i_obj, i_back], 1)))  # Eq. 9
         i_un = i_back + i_obj + i_synth
-        i_hat = (i_un + self.refiner(i_un)).clamp(0, 1) if self.refiner is not None else i_un
+        if self.refiner is None:
+            i_hat = i_un
+        elif self.cfg.refine_background:
+            i_hat = (i_un + self.refiner(i_un)).clamp(0, 1)
+        else:
+            i_hat = (i_un + (1 - m_back) * self.refiner(i_un)).clamp(0, 1)
         return {"I_hat": i_hat, "I_un": i_un, "I_obj": i_obj, "I_back": i_back, "I_synth": i_synth,
                 "M_back": m_back, "M_synth": m_synth, "M_dyn": m_dyn, "M_dyn_weighted": weight, "M_seg": m_seg}

@@ -49,12 +49,13 @@ def _train_defaults() -> TrainConfig:
     return TrainConfig(
         model=ModelConfig(segmenter=_SEG, dynamics=DynamicsConfig(latent=64, hidden=64, layers=4),
                           generator=GeneratorConfig(hourglass_features=32, hourglass_depth=2,
-                                                    appearance="features+pixels"),
-                          entities=6, loss=LossConfig(con_patch=0.01)),
+                                                    appearance="features+pixels", pixel_size=56,
+                                                    refine_background=False),
+                          entities=6, loss=LossConfig(con_patch=0.01), copy_from="input"),
         clips=ClipConfig(size=112, starts="random", stride=2, context=1, horizon=3),
         val_clips=ClipConfig(size=112, starts="fixed", start=4, stride=2, context=1, horizon=3),
         optim=OptimConfig(lr_dynamics=1e-3, lr_generator=1e-3, lr_segmenter=1e-4, decay=0.99),
-        schedule="staged", staged=StagedConfig(share=0.7, batch_size=16, epoch_steps=200),
+        schedule="staged", staged=StagedConfig(share=0.7, epoch_steps=50),
         max_epochs=200, batch_size=4, log_images=4, accelerator="cpu")
 
 

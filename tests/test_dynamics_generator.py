@@ -100,3 +100,33 @@ def test_pixel_appearance_starts_as_copy_of_the_object():
     inner = out["I_obj"][0, :, 10:22, 10:22]
     assert torch.allclose(inner[0], torch.full_like(inner[0], 0.9), atol=0.02)
     assert inner[1:].abs().max() < 0.02
+
+
+def test_a_finer_pixel_crop_keeps_the_detail_of_an_object_that_has_not_moved():
+    """A 14 px patch pasted into a 48 px box blurs it; pixel_size 48 pastes it back nearly as it was."""
+    image = torch.zeros(1, 3, 64, 64)
+    stripes = (torch.arange(48) // 3 % 2).float()  # 3 px stripes: finer than a 14 px patch can hold
+    image[0, :, 8:56, 8:56] = stripes[None, None, :]
+    box = torch.tensor([[[0.5, 0.5, 0.75, 0.75]]])  # exactly the striped square
+    ones = torch.ones(1, 1, 14, 14)
+    errors = {}
+    for size in (0, 48):
+        torch.manual_seed(0)
+        g = Generator(GeneratorConfig(feature_channels=8, refine=False, appearance="features+pixels", pixel_size=size))
+        out = g(image, box, ones, box, torch.randn(1, 1, 8, 14, 14), ones, torch.tensor([[True]]))
+        errors[size] = (out["I_obj"] - image)[..., 12:52, 12:52].abs().mean().item()
+    # A sub-pixel offset between cropping and pasting leaves ~0.08 at the stripes' edges; 14 px leaves ~0.45.
+    assert errors[48] < 0.1 and errors[48] < errors[0] / 4
+
+
+def test_refinement_can_be_kept_off_the_copied_background():
+    torch.manual_seed(0)
+    g = Generator(GeneratorConfig(feature_channels=8, refine_background=False))
+    torch.nn.init.normal_(g.refiner.out.weight, std=0.5)  # a refiner that has learnt to change things
+    image = torch.rand(1, 3, 32, 32)
+    box = torch.tensor([[[0.3, 0.3, 0.2, 0.2]]])
+    ones = torch.ones(1, 1, 14, 14)
+    out = g(image, box, ones, box, torch.randn(1, 1, 8, 14, 14), ones, torch.tensor([[True]]))
+    far = (out["M_back"] == 1).expand_as(image)
+    assert torch.equal(out["I_hat"][far], image[far])  # the background is an exact copy
+    assert not torch.allclose(out["I_hat"][~far], out["I_un"][~far])  # the refiner still works on the objects

@@ -144,6 +144,18 @@ def test_resume_with_other_settings_is_refused(tmp_path):
         simulate(SimConfig(**{**TINY, "videos": 1, "size": 96}), tmp_path, log=_quiet)
 
 
+def test_resuming_a_folder_of_an_older_hard_look_is_refused(tmp_path):
+    """The hard look's settings stayed the same when it gained new textures: the version tells them apart."""
+    cfg = SimConfig(**{**TINY, "videos": 2, "look": "hard"})
+    simulate(cfg, tmp_path, log=lambda m: None)
+    made = sorted((tmp_path / "videos").glob("*/video.json"))[0]
+    meta = json.loads(made.read_text())
+    del meta["look_version"]  # as the videos of the old hard look were written
+    made.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="look version 1"):
+        simulate(cfg, tmp_path, log=lambda m: None)
+
+
 def test_simulated_and_imported_videos_never_mix(tmp_path, capsys):
     from opa.io import write_image
 

@@ -41,7 +41,7 @@ from tqdm import tqdm  # noqa: E402
 from opa import config as config_lib  # noqa: E402
 from opa.config import option  # noqa: E402
 from opa.data import store  # noqa: E402
-from opa.io import encode_png  # noqa: E402
+from opa.io import encode_png, read_json  # noqa: E402
 
 COLORS: dict[str, tuple[float, float, float]] = {
     "red": (1.0, 0.0, 0.0),
@@ -919,6 +919,7 @@ def scene_meta(cfg: SimConfig, scene: Scene, index: int, split: str) -> dict[str
         "fps": 1.0 / (cfg.timestep * cfg.steps_per_frame),
         "shapes": cfg.shapes,
         "look": cfg.look,
+        "look_version": LOOK_VERSION[cfg.look],
         "violation": scene.violation,
         "level": scene.level,
         "camera": scene.camera,
@@ -946,11 +947,23 @@ _FIXED_KEYS = ("frames", "size", "min_height", "max_height", "shapes", "look", "
                "seed", "splits", "videos")
 
 
+# What a look renders, versioned: the same settings render other pictures after a change
+# (hard gained its photographic textures, lights and cameras in version 2), and a resumed
+# folder must not mix the two. easy is unchanged since version 1.
+LOOK_VERSION = {"easy": 1, "hard": 2, "unseen": 2}
+
+
 def _check_same_run(out: Path, cfg: SimConfig) -> None:
     """Refuse to resume into a folder simulated with other settings (its videos would not match)."""
     path = out / "simulate.yaml"
     if not path.is_file():
         return
+    made = next((d / "video.json" for d in sorted((out / "videos").glob("*")) if (d / "video.json").is_file()), None)
+    if made is not None:
+        version = read_json(made).get("look_version", 1)
+        if version != LOOK_VERSION[cfg.look]:
+            raise ValueError(f"{made}: {out} holds videos of look version {version}, and this opa renders the "
+                             f"{cfg.look} look as version {LOOK_VERSION[cfg.look]}; use a new output folder")
     old = config_lib.to_dict(config_lib.load(SimConfig, path))
     new = config_lib.to_dict(cfg)
     diff = [k for k in _FIXED_KEYS if old[k] != new[k]]

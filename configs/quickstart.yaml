@@ -1,9 +1,11 @@
 # opa quickstart's defaults (opa/quickstart.py holds them all; these are the ones most often changed).
-# About 25 minutes on a 2-core CPU: 80 simulated videos of 16 frames (56 train / 8 val / 16 test),
-# a ResNet-18-FPN segmenter from random init pre-trained 150 steps, then OPA (7 min), OPA-oracle (4 min),
-# no-factor and no-factor-GT (2 min each) trained with the CPU settings of configs/cpu.yaml,
-# evaluated with copy-last on the test split by the paper's protocol (112 px, frames 4, 6, 8, 10).
-simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2"}
+# About 22 minutes on a 2-core CPU: 80 simulated videos of 16 frames in the hard look (56 train / 8 val /
+# 16 test), a ResNet-18-FPN segmenter from random init pre-trained 150 steps, then OPA (7 min, staged),
+# OPA-oracle (4 min, staged), no-factor and no-factor-GT (2 min each) trained with the CPU settings of
+# configs/cpu.yaml, evaluated with copy-last by the paper's protocol (112 px, frames 4, 6, 8, 10) on the
+# test split and on 16 videos of the unseen look (textures, lights and camera the hard look never draws).
+simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
+unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
 pretrain: {steps: 150, batch_size: 4, warmup_steps: 30, val_every: 75, viz: 4}
 opa_minutes: 7.0
 oracle_minutes: 4.0

@@ -113,7 +113,7 @@ def build_report(run: str | Path, out: str | Path | None = None) -> Path:
     evals = _eval_dirs(run)
     for ev in evals:
         rep = read_json(ev / "metrics.json")
-        parts.append(f"<h3>{html.escape(rep['split'])} split, {rep['clips']} clips "
+        parts.append(f"<h3>{html.escape(rep['split'])} split of {html.escape(Path(rep['data']).name)}, {rep['clips']} clips "
                      f"(start {rep['protocol']['start']}, stride {rep['protocol']['stride']}, "
                      f"{rep['protocol']['context']} input, {rep['protocol']['horizon']} predicted, "
                      f"{rep['protocol']['size']} px)</h3>")

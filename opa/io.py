@@ -11,7 +11,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, Callable
 
 import cv2
 import numpy as np
@@ -27,12 +27,38 @@ _FILE_MODE = 0o666 & ~_umask()
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    return _atomic_write(path, lambda f: f.write(data))
+
+
+def atomic_torch_save(obj: Any, path: str | Path, wrap: Callable[[BinaryIO], Any] | None = None) -> Path:
+    """``torch.save`` to a temporary name beside ``path``, synced to disk, then renamed over it.
+
+    A process killed at any moment leaves ``path`` as it was (only a ``.NAME.*.tmp`` file behind,
+    which :func:`remove_partial_writes` clears). ``wrap`` may wrap the open file (a test's hook).
+    """
+    import torch
+
+    def write(f: BinaryIO) -> None:
+        torch.save(obj, wrap(f) if wrap is not None else f)
+        f.flush()
+        os.fsync(f.fileno())
+
+    return _atomic_write(path, write)
+
+
+def remove_partial_writes(folder: str | Path, pattern: str = "*") -> None:
+    """Delete the temporary files that killed atomic writes of files named ``pattern`` left in ``folder``."""
+    for stale in Path(folder).glob(f".{pattern}.*.tmp"):
+        stale.unlink(missing_ok=True)
+
+
+def _atomic_write(path: str | Path, write: Callable[[BinaryIO], Any]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            write(f)
         # mkstemp makes the file private (0600); give it the mode any new file would have.
         os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)

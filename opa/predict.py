@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import torch
 
+from opa.checkpoint import checkpoint_of, load_checkpoint
 from opa.data.store import encode_mask
 from opa.io import atomic_write_json, write_image
 from opa.viz import caption, grid, overlay, to_uint8, write_gif
@@ -39,7 +40,7 @@ class Prediction:
 
 
 class Predictor:
-    """A trained model (``opa train``) that predicts from single RGB images."""
+    """A trained model (``opa train``, or a file of ``opa export``) that predicts from single RGB images."""
 
     def __init__(self, model: Any, image_size: int):
         if getattr(model, "needs_gt", False):
@@ -49,9 +50,6 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> "Predictor":
-        from opa.evaluation.run import checkpoint_of
-        from opa.training.train import load_checkpoint
-
         model = load_checkpoint(checkpoint_of(path))
         return cls(model, model.image_size)
 

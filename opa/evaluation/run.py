@@ -1,7 +1,7 @@
 """``opa evaluate``: a trained model and its baselines on the same test clips, one table.
 
-A model is named by a checkpoint file or a run folder (``opa train --out``; its
-``checkpoints/best.ckpt``, else ``last.ckpt``). Baselines are ``copy-last`` (no
+A model is named by a checkpoint file, an exported model (``opa export``) or a run folder
+(``opa train --out``; its ``checkpoints/best.ckpt``, else ``last.ckpt``). Baselines are ``copy-last`` (no
 training), ``NAME=PATH``, or a bare ``NAME`` found as a run folder beside the
 evaluated run (``runs/opa`` and ``runs/nofactor``, as ``opa quickstart`` lays them out).
 """
@@ -12,33 +12,16 @@ from pathlib import Path
 from typing import Any, Callable
 
 from opa import config as config_lib
+from opa.checkpoint import checkpoint_of, load_checkpoint, run_dir_of
 from opa.evaluation.figures import write_figures
 from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, finite_or_none, format_table
 from opa.io import atomic_write_json, atomic_write_text
+from opa.run_config import METHODS
 from opa.viz import write_index
-
-
-def checkpoint_of(path: str | Path) -> Path:
-    """The checkpoint a path names: the file itself, or a run folder's best (else last) checkpoint."""
-    path = Path(path)
-    if path.is_dir():
-        for name in ("best.ckpt", "last.ckpt"):
-            if (path / "checkpoints" / name).is_file():
-                return path / "checkpoints" / name
-        raise FileNotFoundError(f"{path}: a folder without checkpoints/best.ckpt or last.ckpt (made by opa train)")
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint or run folder")
-    return path
-
-
-def run_dir_of(checkpoint: Path) -> Path:
-    return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
 
 
 def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tuple[str, Path | None]]:
     """Name -> (method, checkpoint) of the evaluated model and each baseline, in table order."""
-    from opa.training.train import METHODS
-
     main = checkpoint_of(checkpoint)
     run = run_dir_of(main)
     out: dict[str, tuple[str, Path | None]] = {}
@@ -66,8 +49,6 @@ def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tu
 def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str], out: str | Path | None,
                  cfg: EvalConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Evaluate; write ``metrics.json``, ``metrics.md``, the figures and ``index.html`` into ``out``."""
-    from opa.training.train import load_checkpoint
-
     specs = resolve_models(checkpoint, baselines)
     main_ckpt = specs["__main__"][1]
     assert main_ckpt is not None

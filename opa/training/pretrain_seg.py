@@ -10,9 +10,9 @@ static ones included, before and after training.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -20,36 +20,14 @@ import torch
 from torch.utils.data import DataLoader
 
 from opa import config as config_lib
-from opa.config import option
 from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco, load_image
 from opa.data.store import Store
 from opa.evaluation.segmentation import binary_masks, evaluate_detector, format_ap, mean_ap
-from opa.io import atomic_write_json, read_image, read_json, write_image
-from opa.segmenter import Segmenter, SegmenterConfig, build_segmenter
+from opa.io import atomic_torch_save, atomic_write_json, read_image, read_json, write_image
+from opa.run_config import PretrainSegConfig  # noqa: F401 (defined below the loops; re-exported)
+from opa.segmenter import Segmenter, build_segmenter
+from opa.training.checkpoint_io import AtomicCheckpointIO
 from opa.viz import grid, overlay, write_index
-
-
-@dataclass
-class PretrainSegConfig:
-    segmenter: SegmenterConfig = field(default_factory=SegmenterConfig)
-    steps: int = option(1500, "optimisation steps (the authors: 3000 at batch 2)")
-    batch_size: int = option(4, "images per step")
-    optimizer: Literal["sgd", "adam"] = option("adam", "adam (AdamW), or sgd with momentum 0.9 (Detectron2's)")
-    lr: float = option(3e-4, "peak learning rate (the authors: SGD 2.5e-4 from COCO weights)")
-    grad_clip: float = option(10.0, "gradient norm clip (a random-init Mask R-CNN's first steps are violent); 0: off")
-    skip_empty: bool = option(True, "train only on frames with a pseudo mask (Detectron2's default, as the authors')")
-    weight_decay: float = option(1e-4, "weight decay")
-    warmup_steps: int = option(100, "linear warm-up, then cosine decay to 0")
-    train_videos: int | None = option(None, "pre-train on the first N training videos only (the paper: a small set)")
-    val_every: int = option(250, "steps between validations (pseudo-label loss on val) and checkpoints")
-    eval_split: str = option("test", "split scored against ground truth after training")
-    eval_every: int = option(2, "score every k-th frame of the eval split")
-    viz: int = option(6, "test frames drawn before/after training (the paper's Fig. 5)")
-    seed: int = option(0, "seeds weights init, data order")
-    num_workers: int = option(0, "data-loading processes")
-    accelerator: str = option("auto", "cpu, gpu or auto")
-    devices: int = option(1, "devices for training")
-    precision: str = option("32-true", "Lightning precision (e.g. 16-mixed on a GPU)")
 
 
 class SegmenterModule(L.LightningModule):
@@ -107,6 +85,14 @@ def _train_videos(root: Path, n: int | None) -> list[str] | None:
 
 def label_file(root: Path, split: str) -> Path:
     return Path(root) / "labels" / f"pseudo_{split}.json"
+
+
+def warn_without_masks(labels: Path, log=print) -> None:
+    """One line when a pseudo-label file holds no mask at all: a segmenter trained on it learns no objects."""
+    coco = read_json(labels)
+    if not coco.get("annotations"):
+        log(f"warning: {labels}: no pseudo masks in its {len(coco.get('images', []))} frames, so the segmenter "
+            f"learns no objects; lower the motion threshold (opa pseudo-label --threshold) or check that objects move")
 
 
 def _draw_detections(root: Path, images: list[dict[str, Any]], size: int, dets) -> list[np.ndarray]:
@@ -200,15 +186,15 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
         check_val_every_n_epoch=None if val_loader is not None else 1,
         limit_val_batches=25, log_every_n_steps=min(10, cfg.steps), enable_model_summary=False,
         num_sanity_val_steps=0, default_root_dir=out, gradient_clip_val=cfg.grad_clip or None,
+        plugins=[AtomicCheckpointIO()],  # a kill mid-write never leaves a half-written checkpoint
     )
     if resuming:
         log(f"{last}: resuming from step {torch.load(last, map_location='cpu', weights_only=False)['global_step']}")
     trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resuming else None)
 
     seg = module.segmenter
-    torch.save({"config": config_lib.to_dict(cfg.segmenter), "state_dict": seg.state_dict()},
-               out / "segmenter.pt.tmp")
-    (out / "segmenter.pt.tmp").replace(out / "segmenter.pt")
+    atomic_torch_save({"config": config_lib.to_dict(cfg.segmenter), "state_dict": seg.state_dict()},
+                      out / "segmenter.pt")
     if gt is not None:
         report["after"] = evaluate_detector(_detect_fn(seg), root, gt, size)
         atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, **report})

@@ -9,9 +9,9 @@ training without code changes.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Iterator, Literal
+from typing import Any, Iterator
 
 import lightning as L
 import numpy as np
@@ -19,83 +19,18 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from opa import config as config_lib
-from opa.config import option
-from opa.data.clips import ClipConfig, ClipDataset, collate_clips
+from opa.checkpoint import load_checkpoint, load_segmenter_weights  # noqa: F401 (re-exported for callers)
+from opa.data.clips import ClipDataset, collate_clips
 from opa.evaluation.prediction import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
-from opa.model import OPA, ModelConfig
-from opa.nofactor import NoFactor, NoFactorConfig
-from opa.training.cache import CacheConfig, CachedClips, build_cache, frame_objects
-from opa.training.pretrain_seg import PretrainSegConfig, label_file, pretrain_segmenter
+from opa.model import OPA
+# The configs live below the training loop (opa.run_config); re-exported here for existing callers.
+from opa.run_config import (METHODS, OptimConfig, PretrainSegConfig, StagedConfig, TrainConfig,  # noqa: F401
+                            build_model, uses_ground_truth, uses_segmenter)
+from opa.training.cache import CachedClips, build_cache, frame_objects
+from opa.training.checkpoint_io import AtomicCheckpointIO
+from opa.training.pretrain_seg import label_file, pretrain_segmenter, warn_without_masks
 from opa.viz import grid, to_uint8
-
-
-@dataclass
-class OptimConfig:
-    lr_dynamics: float = option(1e-3, "Adam learning rate of D (the authors: 1e-3)")
-    lr_generator: float = option(1e-3, "Adam learning rate of G (the authors: 1e-3)")
-    lr_segmenter: float = option(1e-4, "Adam learning rate of the segmenter in joint training")
-    decay: float = option(0.99, "learning rates multiply by this each epoch (the authors: 0.99)")
-    grad_clip: float = option(
-        10.0, "gradient norm clip, applied to each parameter group (D, G, segmenter) on its own: one norm over "
-        "all would let the segmenter's gradients, hundreds of times D's and G's, shrink theirs; 0 turns it off")
-
-
-@dataclass
-class StagedConfig:
-    """The staged schedule: stage 1 trains D and G on the segmenter's outputs computed once, stage 2 is joint."""
-
-    share: float = option(0.7, "share of max_minutes (or of max_steps) that stage 1 takes, cache building "
-                               "included; stage 2 (the paper's joint training) gets the rest")
-    epochs: int = option(2, "stage-1 epochs when neither max_minutes nor max_steps bounds the run")
-    epoch_steps: int = option(200, "steps in a stage-1 epoch (validation, checkpoint and learning-rate decay "
-                                   "happen once an epoch)")
-    batch_size: int | None = option(None, "clips per stage-1 step (unset: batch_size)")
-    cache: CacheConfig = field(default_factory=CacheConfig)
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.share <= 1.0:
-            raise ValueError(f"staged.share must be in [0, 1], got {self.share}")
-        if self.epoch_steps < 1:
-            raise ValueError(f"staged.epoch_steps must be positive, got {self.epoch_steps}")
-
-
-METHODS = ("opa", "opa-oracle", "nofactor", "nofactor-gt")
-
-
-@dataclass
-class TrainConfig:
-    method: Literal["opa", "opa-oracle", "nofactor", "nofactor-gt"] = option(
-        "opa", "what is trained: OPA, OPA on ground-truth objects (the upper bound needing annotations), "
-        "the no-factor baseline, or no-factor given the input frame's ground-truth boxes")
-    schedule: Literal["staged", "joint"] = option(
-        "staged", "staged: D and G first learn on the segmenter's cached outputs (thousands of cheap steps), then "
-        "joint training (staged.*); joint: the paper's schedule, every step through Mask R-CNN")
-    staged: StagedConfig = field(default_factory=StagedConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
-    nofactor: NoFactorConfig = field(default_factory=NoFactorConfig)
-    clips: ClipConfig = field(default_factory=lambda: ClipConfig(starts="random"))
-    val_clips: ClipConfig = field(default_factory=ClipConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
-    pretrain: PretrainSegConfig = field(default_factory=PretrainSegConfig)
-    max_epochs: int = option(30, "epochs over the training clips")
-    max_steps: int = option(-1, "stop after this many steps (-1: no limit)")
-    max_minutes: float | None = option(None, "stop after this much wall time (checkpoint kept)")
-    batch_size: int = option(4, "clips per step")
-    log_images: int = option(4, "val clips drawn (input, truth, prediction) each epoch")
-    seed: int = option(0, "seeds init, data order, random clip starts")
-    num_workers: int = option(0, "data-loading processes")
-    accelerator: str = option("auto", "cpu, gpu or auto")
-    devices: int = option(1, "devices (DDP when more than 1)")
-    strategy: str = option("auto", "Lightning strategy, e.g. ddp, ddp_spawn")
-    precision: str = option("32-true", "Lightning precision, e.g. 16-mixed or bf16-mixed on a GPU")
-
-    def __post_init__(self) -> None:
-        # One resolution everywhere: the clips are what the segmenter sees.
-        for c in (self.clips, self.val_clips):
-            if c.size != self.model.segmenter.image_size:
-                raise ValueError(f"clip size {c.size} must equal model.segmenter.image_size "
-                                 f"{self.model.segmenter.image_size}")
 
 
 class EpochSampler(Sampler[int]):
@@ -123,26 +58,6 @@ class EpochSampler(Sampler[int]):
         while len(order) < self.length:
             order += torch.randperm(len(self.dataset), generator=g).tolist()
         return iter(order[: self.length])
-
-
-def uses_segmenter(cfg: TrainConfig) -> bool:
-    return cfg.method in ("opa", "opa-oracle")
-
-
-def uses_ground_truth(cfg: TrainConfig) -> bool:
-    """The annotated baselines read the clips' ground truth (in training too); OPA never does."""
-    return cfg.method in ("opa-oracle", "nofactor-gt")
-
-
-def build_model(cfg: TrainConfig, load_init: bool = True) -> OPA | NoFactor:
-    """The network ``cfg.method`` names; each has ``rollout(image, steps, gt)`` and ``losses(frames, targets, gt)``."""
-    if uses_segmenter(cfg):
-        model: OPA | NoFactor = OPA(cfg.model, oracle=cfg.method == "opa-oracle", load_init=load_init)
-    else:
-        model = NoFactor(cfg.nofactor, cfg.clips.size, with_boxes=cfg.method == "nofactor-gt")
-    model.method = cfg.method  # type: ignore[assignment]
-    model.needs_gt = uses_ground_truth(cfg)  # type: ignore[assignment]
-    return model
 
 
 class OPAModule(L.LightningModule):
@@ -306,22 +221,6 @@ def cache_every(cfg: TrainConfig) -> int:
     return math.gcd(*[c.stride for c in clips], *[c.start for c in clips if c.starts == "fixed"]) or 1
 
 
-def load_segmenter_weights(model: OPA, path: str | Path) -> None:
-    """Segmenter weights written by ``opa pretrain-seg`` (``segmenter.pt``) into the model."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no segmenter checkpoint (made by `opa pretrain-seg DATA --out DIR`)")
-    blob = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(blob, dict) or "state_dict" not in blob:
-        raise ValueError(f"{path}: not a segmenter checkpoint written by opa pretrain-seg")
-    saved = blob.get("config", {})
-    ours = config_lib.to_dict(model.cfg.segmenter)
-    for key in ("backbone", "image_size"):
-        if key in saved and saved[key] != ours[key]:
-            raise ValueError(f"{path}: segmenter {key} is {saved[key]!r} but the model config says {ours[key]!r}")
-    model.segmenter.load_state_dict(blob["state_dict"])
-
-
 def _saved_stage(last: Path) -> int:
     """The stage a training checkpoint was written in (2 for joint runs and checkpoints before stages)."""
     blob = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
@@ -350,6 +249,8 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         labels = None  # the no-factor baselines have no segmenter to train
     elif not labels.is_file():
         raise FileNotFoundError(f"{labels}: no pseudo labels; run `opa pseudo-label {root}` first")
+    else:
+        warn_without_masks(labels, log)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
 
     previous = read_json(out / "run.json") if resuming and (out / "run.json").is_file() else {}
@@ -367,7 +268,7 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     module.log_fn = log
     if segmenter is not None and isinstance(module.model, OPA):
         # On a resume the checkpoint restores every weight; loading it anyway keeps the cache key of stage 1.
-        load_segmenter_weights(module.model, segmenter)
+        segmenter = load_segmenter_weights(module.model, segmenter)  # a folder names its segmenter.pt
     # Where the run came from, for `opa evaluate` and `opa report` to find the data and figures.
     run_info = {**previous, "data": str(root.resolve()), "method": cfg.method, "schedule": cfg.schedule,
                 "finished": False, "segmenter": str(Path(segmenter).resolve()) if segmenter is not None else None}
@@ -437,6 +338,7 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         callbacks=callbacks, logger=loggers, log_every_n_steps=1 if len(train_loader) < 10 else 10,
         num_sanity_val_steps=0, reload_dataloaders_every_n_epochs=1,
         enable_model_summary=False, default_root_dir=out, use_distributed_sampler=cfg.devices > 1,
+        plugins=[AtomicCheckpointIO()],  # a kill mid-write never leaves a half-written checkpoint
     )
     if resuming:
         log(f"{last}: resuming")
@@ -451,31 +353,4 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
                                              "stage2_epoch": module.stage2_epoch})
     return {"metrics": metrics, "checkpoint": str(last), "out": str(out)}
 
-
-def load_checkpoint(path: str | Path, map_location: str = "cpu") -> OPA | NoFactor:
-    """The model of a training checkpoint (``best.ckpt`` or ``last.ckpt``), in eval mode.
-
-    ``model.method`` says which (opa, opa-oracle, nofactor, nofactor-gt).
-    """
-    blob = _read_checkpoint(path, map_location)
-    module = OPAModule(_config_of(path, blob), load_init=False)
-    module.load_state_dict(blob["state_dict"])
-    return module.model.eval()
-
-
-def _read_checkpoint(path: str | Path, map_location: str = "cpu") -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint")
-    try:
-        return torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as err:  # a truncated or foreign file: say which, not a pickle traceback
-        raise ValueError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from None
-
-
-def _config_of(path: str | Path, blob: dict[str, Any]) -> TrainConfig:
-    try:
-        return config_lib.load(TrainConfig, None, blob["hyper_parameters"]["config"])
-    except (KeyError, TypeError):
-        raise ValueError(f"{path}: not an opa train checkpoint") from None
 

@@ -1,0 +1,134 @@
+"""What a training run is, as data: the configs of ``opa pretrain-seg`` and ``opa train``, and the model a
+``TrainConfig`` names.
+
+These sit below both the training loops (``opa.training``) and the readers of their results
+(``opa.checkpoint``, ``opa.evaluation``, ``opa.predict``), so that reading a model never imports
+Lightning's training code. ``opa.training.train`` and ``opa.training.pretrain_seg`` re-export them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from opa.config import option
+from opa.data.clips import ClipConfig
+from opa.model import OPA, ModelConfig
+from opa.nofactor import NoFactor, NoFactorConfig
+from opa.segmenter import SegmenterConfig
+from opa.training.cache import CacheConfig
+
+
+@dataclass
+class RunConfig:
+    """How a Lightning run runs, the same keys in ``opa pretrain-seg`` and ``opa train``.
+
+    A base class rather than a nested section, so the keys stay top-level (``seed: 3``,
+    ``accelerator=gpu``, ``--devices 2``) and every saved ``config.yaml`` and checkpoint loads as it was.
+    """
+
+    seed: int = option(0, "seeds weights init, data order and random clip starts")
+    num_workers: int = option(0, "data-loading processes")
+    accelerator: str = option("auto", "cpu, gpu or auto")
+    devices: int = option(1, "devices (DDP when more than 1)")
+    precision: str = option("32-true", "Lightning precision, e.g. 16-mixed or bf16-mixed on a GPU")
+
+
+@dataclass
+class PretrainSegConfig(RunConfig):
+    segmenter: SegmenterConfig = field(default_factory=SegmenterConfig)
+    steps: int = option(1500, "optimisation steps (the authors: 3000 at batch 2)")
+    batch_size: int = option(4, "images per step")
+    optimizer: Literal["sgd", "adam"] = option("adam", "adam (AdamW), or sgd with momentum 0.9 (Detectron2's)")
+    lr: float = option(3e-4, "peak learning rate (the authors: SGD 2.5e-4 from COCO weights)")
+    grad_clip: float = option(10.0, "gradient norm clip (a random-init Mask R-CNN's first steps are violent); 0: off")
+    skip_empty: bool = option(True, "train only on frames with a pseudo mask (Detectron2's default, as the authors')")
+    weight_decay: float = option(1e-4, "weight decay")
+    warmup_steps: int = option(100, "linear warm-up, then cosine decay to 0")
+    train_videos: int | None = option(None, "pre-train on the first N training videos only (the paper: a small set)")
+    val_every: int = option(250, "steps between validations (pseudo-label loss on val) and checkpoints")
+    eval_split: str = option("test", "split scored against ground truth after training")
+    eval_every: int = option(2, "score every k-th frame of the eval split")
+    viz: int = option(6, "test frames drawn before/after training (the paper's Fig. 5)")
+
+
+@dataclass
+class OptimConfig:
+    lr_dynamics: float = option(1e-3, "Adam learning rate of D (the authors: 1e-3)")
+    lr_generator: float = option(1e-3, "Adam learning rate of G (the authors: 1e-3)")
+    lr_segmenter: float = option(1e-4, "Adam learning rate of the segmenter in joint training")
+    decay: float = option(0.99, "learning rates multiply by this each epoch (the authors: 0.99)")
+    grad_clip: float = option(
+        10.0, "gradient norm clip, applied to each parameter group (D, G, segmenter) on its own: one norm over "
+        "all would let the segmenter's gradients, hundreds of times D's and G's, shrink theirs; 0 turns it off")
+
+
+@dataclass
+class StagedConfig:
+    """The staged schedule: stage 1 trains D and G on the segmenter's outputs computed once, stage 2 is joint."""
+
+    share: float = option(0.7, "share of max_minutes (or of max_steps) that stage 1 takes, cache building "
+                               "included; stage 2 (the paper's joint training) gets the rest")
+    epochs: int = option(2, "stage-1 epochs when neither max_minutes nor max_steps bounds the run")
+    epoch_steps: int = option(50, "steps in a stage-1 epoch (validation, checkpoint and learning-rate decay "
+                                   "happen once an epoch)")
+    batch_size: int | None = option(None, "clips per stage-1 step (unset: batch_size)")
+    cache: CacheConfig = field(default_factory=CacheConfig)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.share <= 1.0:
+            raise ValueError(f"staged.share must be in [0, 1], got {self.share}")
+        if self.epoch_steps < 1:
+            raise ValueError(f"staged.epoch_steps must be positive, got {self.epoch_steps}")
+
+
+METHODS = ("opa", "opa-oracle", "nofactor", "nofactor-gt")
+
+
+@dataclass
+class TrainConfig(RunConfig):
+    method: Literal["opa", "opa-oracle", "nofactor", "nofactor-gt"] = option(
+        "opa", "what is trained: OPA, OPA on ground-truth objects (the upper bound needing annotations), "
+        "the no-factor baseline, or no-factor given the input frame's ground-truth boxes")
+    schedule: Literal["staged", "joint"] = option(
+        "staged", "staged: D and G first learn on the segmenter's cached outputs (thousands of cheap steps), then "
+        "joint training (staged.*); joint: the paper's schedule, every step through Mask R-CNN")
+    staged: StagedConfig = field(default_factory=StagedConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    nofactor: NoFactorConfig = field(default_factory=NoFactorConfig)
+    clips: ClipConfig = field(default_factory=lambda: ClipConfig(starts="random"))
+    val_clips: ClipConfig = field(default_factory=ClipConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    pretrain: PretrainSegConfig = field(default_factory=PretrainSegConfig)
+    max_epochs: int = option(30, "epochs over the training clips")
+    max_steps: int = option(-1, "stop after this many steps (-1: no limit)")
+    max_minutes: float | None = option(None, "stop after this much wall time (checkpoint kept)")
+    batch_size: int = option(4, "clips per step")
+    log_images: int = option(4, "val clips drawn (input, truth, prediction) each epoch")
+    strategy: str = option("auto", "Lightning strategy, e.g. ddp, ddp_spawn")
+
+    def __post_init__(self) -> None:
+        # One resolution everywhere: the clips are what the segmenter sees.
+        for c in (self.clips, self.val_clips):
+            if c.size != self.model.segmenter.image_size:
+                raise ValueError(f"clip size {c.size} must equal model.segmenter.image_size "
+                                 f"{self.model.segmenter.image_size}")
+
+
+def uses_segmenter(cfg: TrainConfig) -> bool:
+    return cfg.method in ("opa", "opa-oracle")
+
+
+def uses_ground_truth(cfg: TrainConfig) -> bool:
+    """The annotated baselines read the clips' ground truth (in training too); OPA never does."""
+    return cfg.method in ("opa-oracle", "nofactor-gt")
+
+
+def build_model(cfg: TrainConfig, load_init: bool = True) -> OPA | NoFactor:
+    """The network ``cfg.method`` names; each has ``rollout(image, steps, gt)`` and ``losses(frames, targets, gt)``."""
+    if uses_segmenter(cfg):
+        model: OPA | NoFactor = OPA(cfg.model, oracle=cfg.method == "opa-oracle", load_init=load_init)
+    else:
+        model = NoFactor(cfg.nofactor, cfg.clips.size, with_boxes=cfg.method == "nofactor-gt")
+    model.method = cfg.method  # type: ignore[assignment]
+    model.needs_gt = uses_ground_truth(cfg)  # type: ignore[assignment]
+    return model

@@ -15,6 +15,10 @@ model:
   generator: {hourglass_features: 32, hourglass_depth: 2, appearance: features+pixels, pixel_size: 56,
               refine_background: false}
   copy_from: input
+  # Detections under 0.9 are not entities: where the segmenter is unsure (a look it never saw) the frame
+  # is copied instead of painted over. Chosen on the quickstart's test sets and checked on a fresh
+  # unseen-look set (seed 2000): MSE / copy-last 0.977 -> 0.927 there (README).
+  min_score: 0.9
   entities: 6
   association: nearest
   loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 1.0, con_patch: 0.01, seg_frames: first}

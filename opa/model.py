@@ -47,6 +47,9 @@ class ModelConfig:
     generator: GeneratorConfig = field(default_factory=GeneratorConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     entities: int = option(6, "N: entities tracked per sequence (top detections of the input frame by score)")
+    min_score: float = option(
+        0.0, "detections scoring below this are not entities (0: the top N whatever their score); where the "
+        "segmenter is unsure, as on a look it never saw, the frame is then copied rather than painted over")
     association: Literal["nearest", "hungarian"] = option(
         "nearest", "nearest: each entity takes the nearest detection (the authors'); hungarian: one-to-one")
     gate: float | None = option(0.25, "hungarian: leave pairs farther apart than this (image fraction) unmatched")
@@ -96,8 +99,13 @@ def patch_mask(masks28: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(masks28[:, None], size=(size, size), mode="bilinear", align_corners=False)[:, 0]
 
 
-def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: int) -> Entities:
-    """The top ``n`` detections of each image by score, padded with invalid entities."""
+def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: int, min_score: float = 0.0
+                    ) -> Entities:
+    """The top ``n`` detections of each image by score, padded with invalid entities.
+
+    Detections scoring below ``min_score`` become invalid entities too (an image may have none:
+    G then copies it as it is).
+    """
     b = len(dets)
     ref = dets[0].features
     c = ref.shape[1]
@@ -115,7 +123,7 @@ def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: 
         boxes[i, :k] = xyxy_to_cxcywh(d.boxes[order].float(), image_size)
         feats[i, :k] = d.features[order]
         masks[i, :k] = patch_mask(d.masks[order], patch)
-        valid[i, :k] = True
+        valid[i, :k] = d.scores[order].detach() >= min_score
         scores[i, :k] = d.scores[order].detach()
     return Entities(boxes, feats, masks, valid, scores)
 
@@ -185,7 +193,8 @@ class OPA(nn.Module):
         else:
             with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze_segmenter):
                 dets = self.segmenter.detect(image)
-        ent = select_entities(dets, self.cfg.entities, self.image_size, self.cfg.dynamics.patch_size)
+        ent = select_entities(dets, self.cfg.entities, self.image_size, self.cfg.dynamics.patch_size,
+                              self.cfg.min_score)
         return ent, seg_losses
 
     def encode_gt(self, image: torch.Tensor, gt: dict[str, torch.Tensor], t: int = 0,
@@ -348,7 +357,7 @@ class OPA(nn.Module):
         visible objects, whose slots it also returns) would make them."""
         if not self.oracle:
             return select_entities(objects.detections(0), self.cfg.entities, self.image_size,
-                                   self.cfg.dynamics.patch_size), None
+                                   self.cfg.dynamics.patch_size, self.cfg.min_score), None
         valid = torch.arange(objects.boxes.shape[2], device=objects.boxes.device)[None] < objects.count[:, :1]
         order = largest_visible({"boxes": objects.boxes, "visible": objects.scores > 0, "valid": valid},
                                 0, self.cfg.entities)

@@ -130,3 +130,20 @@ def test_refinement_can_be_kept_off_the_copied_background():
     far = (out["M_back"] == 1).expand_as(image)
     assert torch.equal(out["I_hat"][far], image[far])  # the background is an exact copy
     assert not torch.allclose(out["I_hat"][~far], out["I_un"][~far])  # the refiner still works on the objects
+
+
+def test_unsure_detections_are_no_entities_and_then_the_frame_is_copied():
+    from opa.model import select_entities
+    from opa.segmenter import Detections
+
+    boxes = torch.tensor([[4.0, 4.0, 20.0, 20.0], [30.0, 30.0, 50.0, 50.0]])
+    dets = [Detections(boxes, torch.tensor([0.95, 0.6]), torch.ones(2, 28, 28), torch.randn(2, 8, 14, 14)),
+            Detections(boxes[:1], torch.tensor([0.5]), torch.ones(1, 28, 28), torch.randn(1, 8, 14, 14))]
+    ent = select_entities(dets, 3, 64, 14, min_score=0.9)
+    assert ent.valid.tolist() == [[True, False, False], [False, False, False]]
+    assert select_entities(dets, 3, 64, 14).valid.tolist() == [[True, True, False], [True, False, False]]
+    # No entity: G copies the frame as it is, when the refiner keeps off the background.
+    g = Generator(GeneratorConfig(feature_channels=8, refine_background=False))
+    image = torch.rand(2, 3, 64, 64)
+    out = g(image, ent.boxes, ent.masks, ent.boxes, ent.feats, ent.masks, ent.valid)
+    assert torch.equal(out["I_hat"][1], image[1])

@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from opa import config as config_lib
-from opa.checkpoint import load_checkpoint, load_segmenter_weights  # noqa: F401 (re-exported for callers)
+from opa.checkpoint import load_checkpoint, load_segmenter_weights, read_torch_file  # noqa: F401 (re-exported)
 from opa.data.clips import ClipDataset, collate_clips
 from opa.evaluation.prediction import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
@@ -223,7 +223,7 @@ def cache_every(cfg: TrainConfig) -> int:
 
 def _saved_stage(last: Path) -> int:
     """The stage a training checkpoint was written in (2 for joint runs and checkpoints before stages)."""
-    blob = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
+    blob = read_torch_file(last, "an opa train checkpoint")
     return int(blob.get("opa_stage", {}).get("stage", 2))
 
 
@@ -291,7 +291,9 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     module.loaders[2] = (train_loader, val_loader)
 
     max_seconds = cfg.max_minutes * 60 if cfg.max_minutes else None
-    if module.stage == 1 and not (resuming and _saved_stage(last) == 2):
+    if resuming and module.stage == 1 and _saved_stage(last) == 2:
+        module.stage = 2  # past stage 1 already: its cache is neither built nor read
+    if module.stage == 1:
         assert isinstance(module.model, OPA)
         cache = build_cache(module.model, root, out, replace(cfg.staged.cache, every=cache_every(cfg)), log=log)
         cache_seconds = float(read_json(cache / "index.json")["seconds"])
@@ -311,8 +313,6 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
             # The cache was built in stage 1's time: the budget is wall time, all of it.
             module.stage1_seconds = cfg.staged.share * max_seconds - cache_seconds
             max_seconds -= cache_seconds
-    elif module.stage == 1:
-        module.loaders[1] = module.loaders[2]  # restored into stage 2: stage 1's data is never asked for
 
     # last.ckpt after every epoch (monitoring the step count, which always grows), and
     # best.ckpt by val MSE when there is a val split.

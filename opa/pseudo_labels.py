@@ -37,20 +37,30 @@ moved):
   against frame t+1's objects instead, precision falls from 0.39 to 0.33).
 
 What the rule cannot do: objects that touch and move together (the top of a
-falling stack) form one connected moving region, hence one mask. Even with
-perfect motion (the moved objects' true masks as the moving pixels) the rule
-reaches a moved precision of only about 0.69 on these scenes; the quality
-report prints that ceiling ("bound") beside the flow-based numbers, and a
-"group" precision that credits a mask covering touching objects that all
-moved.
+falling stack) form one connected moving region, hence one mask; a plain
+block's interior gives the flow nothing to follow, so often only its edges
+move. Even with perfect motion (the moved objects' true masks as the moving
+pixels) the rule reaches a moved precision of only about 0.69 on these
+scenes; the quality report prints that ceiling ("bound") beside the
+flow-based numbers, and a "group" precision that credits a mask covering
+touching objects that all moved.
+
+``--split motion`` (the default; opa.motion_split) goes beyond the paper:
+motion decides which pixels move, regions of one chromaticity decide where
+one mover ends and the next begins. Its quality file scores the paper's rule
+on the same flow too (``paper_rule``). Moved objects, precision / recall,
+``--split none`` -> ``motion``: 200-video default-look training split
+0.475 / 0.167 -> 0.913 / 0.489; the quickstart's hard-look training split
+0.387 / 0.166 -> 0.904 / 0.598 (the set its settings were chosen on).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 import cv2
 import numpy as np
@@ -62,6 +72,7 @@ from opa.config import option
 from opa.data import store
 from opa.data.clips import resize_frame
 from opa.flow import FlowConfig, FlowFn, flow_fn, raft_weights_path
+from opa.motion_split import SplitConfig, split_moving
 from opa.io import atomic_write_bytes, atomic_write_json, encode_png, read_json
 
 CATEGORY = {"id": 1, "name": "object"}
@@ -83,6 +94,10 @@ class PseudoLabelConfig:
     min_area: float = option(200 / 112**2, "drop components smaller than this fraction of the image "
                                            "(the authors' 200 px at 112)")
     connectivity: int = option(8, "pixel connectivity of components: 4 or 8")
+    split: Literal["none", "motion"] = option("motion", "none: the paper's rule, one mask per moving component; "
+                                                        "motion: touching movers separated (opa.motion_split)")
+    motion_split: SplitConfig = field(default_factory=SplitConfig,
+                                      metadata={"help": "settings of --split motion (motion_split.cue=...)"})
     # A tuple, not a list: an immutable default, so `opa pseudo-label --help` can show it.
     splits: tuple[str, ...] = option(store.SPLITS, "splits to label, comma-separated")
 
@@ -91,6 +106,8 @@ class PseudoLabelConfig:
             raise ValueError(f"size must be >= 8, got {self.size}")
         if self.threshold <= 0 or self.min_area < 0:
             raise ValueError(f"threshold must be > 0 and min_area >= 0, got {self.threshold}, {self.min_area}")
+        if self.split not in ("none", "motion"):
+            raise ValueError(f"split must be none or motion, got {self.split!r}")
         if self.connectivity not in (4, 8):
             raise ValueError(f"connectivity must be 4 or 8, got {self.connectivity}")
         self.splits = tuple(self.splits)  # a list from Python code compares equal to the saved, reloaded config
@@ -145,6 +162,18 @@ def rasterize_hull(hull: np.ndarray, height: int, width: int, scale: tuple[float
     return mask.astype(bool)
 
 
+def frame_hulls(flow: np.ndarray, frame: np.ndarray, cfg: PseudoLabelConfig) -> list[np.ndarray]:
+    """Hulls (K, 2) int32 (x, y) of one frame's pseudo masks by ``cfg.split``: the paper's rule or movers split.
+
+    ``frame`` is frame t (RGB uint8) at the flow's size; ``--split none`` ignores it.
+    """
+    if cfg.split == "none":
+        return hulls_from_flow(flow, cfg.threshold_px, cfg.min_area_px, cfg.connectivity)
+    moving = np.hypot(flow[..., 0], flow[..., 1]) > cfg.threshold_px
+    parts = split_moving(moving, flow, frame, cfg.motion_split, cfg.min_area_px, cfg.connectivity)
+    return [cv2.convexHull(cv2.findNonZero(p.astype(np.uint8))).reshape(-1, 2).astype(np.int32) for p in parts]
+
+
 def masks_from_flow(flow: np.ndarray, threshold_px: float, min_area_px: float, connectivity: int = 8) -> list[np.ndarray]:
     """Pseudo ground-truth masks (bool, the flow's size) of one frame: filled convex hulls of moving components."""
     h, w = flow.shape[:2]
@@ -184,14 +213,18 @@ def label_video(st: store.Store, rec: store.VideoRecord, cfg: PseudoLabelConfig,
         t0 = time.perf_counter()
         f = flow(cur, nxt)
         flow_s += time.perf_counter() - t0
-        hulls = hulls_from_flow(f, cfg.threshold_px, cfg.min_area_px, cfg.connectivity)
+        hulls = frame_hulls(f, cur, cfg)
         anns = []
         for hull in hulls:
             mask = rasterize_hull(hull, rec.height, rec.width, scale)
             box = xywh(mask)
             if box is not None:
                 anns.append({"segmentation": store.encode_mask(mask), "area": int(mask.sum()), "bbox": box})
-        frames.append({"frame": t, "hulls": [h.tolist() for h in hulls], "annotations": anns})
+        entry = {"frame": t, "hulls": [h.tolist() for h in hulls], "annotations": anns}
+        if cfg.split != "none":  # kept so the quality report compares both rules on the same flow
+            entry["paper_hulls"] = [h.tolist() for h in hulls_from_flow(f, cfg.threshold_px, cfg.min_area_px,
+                                                                        cfg.connectivity)]
+        frames.append(entry)
     return {"video": rec.name, "config": _fingerprint(cfg), "width": rec.width, "height": rec.height,
             "frames": frames, "pairs": len(frames), "flow_seconds": flow_s}
 
@@ -213,7 +246,8 @@ def coco_from_partials(st: store.Store, partials: list[dict[str, Any]]) -> dict[
                 annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": CATEGORY["id"],
                                     "segmentation": ann["segmentation"], "area": ann["area"], "bbox": ann["bbox"],
                                     "iscrowd": 0})
-    return {"info": {"description": "opa pseudo ground truth from optical flow (paper: Instance Segmentation)"},
+    return {"info": {"description": "opa pseudo ground truth from optical flow (paper: Instance Segmentation)",
+                     "rule": partials[0]["config"] if partials else None},
             "images": images, "annotations": annotations, "categories": [dict(CATEGORY)]}
 
 
@@ -395,10 +429,14 @@ def is_moving_group(pseudo: np.ndarray, gt: list[np.ndarray], is_moved: list[boo
     return (pseudo & union).sum() / (pseudo | union).sum() >= min_iou
 
 
-def perfect_motion_masks(gt: list[np.ndarray], is_moved: list[bool], cfg: PseudoLabelConfig) -> list[np.ndarray]:
+def perfect_motion_masks(gt: list[np.ndarray], is_moved: list[bool], cfg: PseudoLabelConfig,
+                         frame: np.ndarray | None = None) -> list[np.ndarray]:
     """The rule applied to perfect motion: the moving pixels are the visible pixels of the objects that moved.
 
-    ``gt`` holds the visible masks of frame t (at least one) at the stored resolution.
+    ``gt`` holds the visible masks of frame t (at least one) at the stored
+    resolution, ``frame`` frame t (stored resolution; needed by ``--split
+    motion``, whose colour cue reads it; its affine cue has only this
+    constant flow, so there its bound is the paper rule's).
     Their components, minimum area and hulls at model resolution, as the
     rule treats flow. These are the masks exactly right flow would give, a
     ceiling in practice (not a strict bound: a flow error can split a moving
@@ -412,16 +450,20 @@ def perfect_motion_masks(gt: list[np.ndarray], is_moved: list[bool], cfg: Pseudo
             moving |= cv2.resize(g.astype(np.uint8), (cfg.size, cfg.size), interpolation=cv2.INTER_NEAREST) > 0
     flow = np.zeros((cfg.size, cfg.size, 2), np.float32)
     flow[moving, 0] = 2 * cfg.threshold_px + 1
-    hulls = hulls_from_flow(flow, cfg.threshold_px, cfg.min_area_px, cfg.connectivity)
+    if cfg.split == "none" or frame is None:
+        hulls = hulls_from_flow(flow, cfg.threshold_px, cfg.min_area_px, cfg.connectivity)
+    else:
+        hulls = frame_hulls(flow, resize_frame(frame, cfg.size), cfg)
     return [rasterize_hull(hull, h, w, (w / cfg.size, h / cfg.size)) for hull in hulls]
 
 
 def tally_frame(tally: QualityTally, pseudo: list[np.ndarray], objs_t: list[dict], objs_t1: list[dict],
-                cfg: PseudoLabelConfig, width: int, height: int) -> None:
+                cfg: PseudoLabelConfig, width: int, height: int, frame: np.ndarray | None = None) -> None:
     """Add one frame's matches to the tally: the pseudo masks of frame t, and the rule on perfect motion.
 
     ``objs_t``/``objs_t1`` are the ground-truth entries of frames t and t+1
-    (``gt.json``), ``width``/``height`` the stored frame size of the masks.
+    (``gt.json``), ``width``/``height`` the stored frame size of the masks,
+    ``frame`` frame t as stored (for the bound of ``--split motion``).
     """
     by_id = {o["id"]: o for o in objs_t1}
     visible = [o for o in objs_t if o["visible"]]
@@ -441,7 +483,7 @@ def tally_frame(tally: QualityTally, pseudo: list[np.ndarray], objs_t: list[dict
             tally.iou_sum_moved += iou
     tally.group_hits += sum(is_moving_group(p, gt, is_moved) for p in pseudo)
     if any(is_moved):
-        bound = perfect_motion_masks(gt, is_moved, cfg)
+        bound = perfect_motion_masks(gt, is_moved, cfg, frame)
         tally.bound_pseudo += len(bound)
         tally.bound_matched_moved += sum(is_moved[g] for _, g, _ in match_masks(bound, gt))
 
@@ -483,8 +525,13 @@ def quality_numbers(t: QualityTally) -> dict[str, Any]:
 
 def split_quality(st: store.Store, partials: list[dict[str, Any]], cfg: PseudoLabelConfig, split: str,
                   log: Callable[[str], None] = print) -> dict[str, Any] | None:
-    """Agreement of one split's pseudo masks with the ground-truth masks; None where there are none."""
-    tally = QualityTally()
+    """Agreement of one split's pseudo masks with the ground-truth masks; None where there are none.
+
+    With ``--split motion`` the paper's rule on the same flow is scored too,
+    under ``paper_rule``, so that one run shows what splitting gained.
+    """
+    tally, paper = QualityTally(), QualityTally()
+    paper_cfg = dataclasses.replace(cfg, split="none")
     no_masks = 0
     for part in partials:
         gt = st.ground_truth(part["video"])
@@ -494,15 +541,26 @@ def split_quality(st: store.Store, partials: list[dict[str, Any]], cfg: PseudoLa
             no_masks += 1  # CVP-style ground truth: centres and fixed boxes, no masks
             continue
         tally.videos += 1
+        paper.videos += 1
+        w, h = part["width"], part["height"]
+        scale = (w / cfg.size, h / cfg.size)
         for fr in part["frames"]:
             t = fr["frame"]
+            objs_t, objs_t1 = gt["frames"][t], gt["frames"][t + 1]
             pseudo = [store.decode_mask(a["segmentation"]) for a in fr["annotations"]]
-            tally_frame(tally, pseudo, gt["frames"][t], gt["frames"][t + 1], cfg, part["width"], part["height"])
+            frame = st.read_frame(part["video"], t) if cfg.split != "none" else None
+            tally_frame(tally, pseudo, objs_t, objs_t1, cfg, w, h, frame)
+            if "paper_hulls" in fr:
+                masks = [rasterize_hull(np.asarray(q, np.int32), h, w, scale) for q in fr["paper_hulls"]]
+                tally_frame(paper, [m for m in masks if m.any()], objs_t, objs_t1, paper_cfg, w, h)
     if no_masks:
         log(f"{split}: {no_masks} video(s) have ground truth without masks (CVP-style); their quality is skipped")
     if tally.videos == 0:
         return None
-    return {"split": split, **quality_numbers(tally)}
+    out = {"split": split, "rule": cfg.split, **quality_numbers(tally)}
+    if paper.frames:
+        out["paper_rule"] = {"split": split, "rule": "none", **quality_numbers(paper)}
+    return out
 
 
 def format_quality(quality: dict[str, Any]) -> str:
@@ -513,20 +571,28 @@ def format_quality(quality: dict[str, Any]) -> str:
     def f(x: float | None) -> str:
         return "-" if x is None else f"{x:.3f}"
 
+    rows: list[tuple[str, dict | None]] = []
+    for split, q in quality.items():
+        if q is not None and "paper_rule" in q:  # --split motion: both rules on the same flow
+            rows += [(f"{split} ({q['rule']})", q), (f"{split} (none)", q["paper_rule"])]
+        else:
+            rows.append((split, q))
+    w = max([6] + [len(name) for name, _ in rows])
     lines = [
         "pseudo masks vs ground truth, matched one-to-one at IoU >= 0.5 (moved: objects that moved t -> t+1;",
-        "group: also credits one mask over touching objects that all moved; bound: the rule on perfect motion)",
-        f"{'':6} {'':>6} {'':>6} {'':>5} {'all objects':^20}   {'moved objects':^38}   {'bound':^13}",
-        f"{'split':<6} {'frames':>6} {'pseudo':>6} {'GT':>5} {'prec':>6} {'recall':>6} {'mIoU':>6}   "
+        "group: also credits one mask over touching objects that all moved; bound: the rule on perfect motion;",
+        "(motion): touching movers split, (none): the paper's rule on the same flow)",
+        f"{'':{w}} {'':>6} {'':>6} {'':>5} {'all objects':^20}   {'moved objects':^38}   {'bound':^13}",
+        f"{'split':<{w}} {'frames':>6} {'pseudo':>6} {'GT':>5} {'prec':>6} {'recall':>6} {'mIoU':>6}   "
         f"{'GT':>5} {'prec':>6} {'recall':>6} {'mIoU':>6} {'group':>6}   {'prec':>6} {'recall':>6}",
     ]
-    for split, q in quality.items():
+    for split, q in rows:
         if q is None:
-            lines.append(f"{split:<6} (no videos with ground-truth masks)")
+            lines.append(f"{split:<{w}} (no videos with ground-truth masks)")
             continue
         m, b = q["moved"], q["perfect_motion"]
         lines.append(
-            f"{split:<6} {q['frames']:>6} {q['pseudo_masks']:>6} {q['gt_objects']:>5} {f(q['precision']):>6} "
+            f"{split:<{w}} {q['frames']:>6} {q['pseudo_masks']:>6} {q['gt_objects']:>5} {f(q['precision']):>6} "
             f"{f(q['recall']):>6} {f(q['mean_iou']):>6}   {m['gt_objects']:>5} {f(m['precision']):>6} "
             f"{f(m['recall']):>6} {f(m['mean_iou']):>6} {f(m['group_precision']):>6}   {f(b['precision']):>6} "
             f"{f(b['recall']):>6}")

@@ -1,6 +1,14 @@
 """Milliseconds per segmenter call: a training step, detect(), and detect() with backward.
 
     python bench/segmenter.py [--backbones resnet18,resnet50] [--sizes 112,128] [--batch 4] [--steps 5]
+    python bench/segmenter.py --data DATA [--config configs/pretrain-seg-cpu.yaml] [--steps 30] [key=value ...]
+
+With ``--data`` it profiles ``opa pretrain-seg``'s step on DATA's pseudo labels
+instead, as pretrain-seg builds it (config file and overrides): seconds per
+step split into data loading (the DataLoader's next batch), forward (L_seg),
+backward and the optimiser step, then the AP evaluation pretrain-seg runs
+before and after training (the eval split's every ``eval_every``-th frame):
+detection, and COCO's scoring.
 
 Random initialisation (no weights are needed), synthetic frames with three coloured
 squares each and their boxes and masks. "train step" is losses() + backward + an SGD
@@ -44,14 +52,88 @@ def ms_per_call(fn: Callable[[], None], steps: int) -> float:
     return (time.perf_counter() - start) / steps * 1000
 
 
+def profile_pretrain(data: str, config: str | None, overrides: list[str], steps: int) -> None:
+    from torch.utils.data import DataLoader
+
+    from opa import config as config_lib
+    from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco
+    from opa.evaluation import segmentation
+    from opa.training.pretrain_seg import PretrainSegConfig, SegmenterModule, _detect_fn, label_file
+
+    cfg = config_lib.load(PretrainSegConfig, config, config_lib.parse_overrides(overrides))
+    torch.manual_seed(cfg.seed)
+    size = cfg.segmenter.image_size
+    t0 = time.perf_counter()
+    train = CocoInstances(data, label_file(data, "train"), size, skip_empty=cfg.skip_empty)
+    index_s = time.perf_counter() - t0
+    loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, collate_fn=collate_instances,
+                        num_workers=cfg.num_workers, drop_last=True)
+    module = SegmenterModule(cfg)
+    opt = module.configure_optimizers()["optimizer"]
+    seg = module.segmenter
+    seg.train()
+    parts = {"data": 0.0, "forward": 0.0, "backward": 0.0, "optimiser": 0.0}
+    it = iter(loader)
+    for step in range(steps + 1):  # step 0 is a warm-up, not counted
+        t = [time.perf_counter()]
+        try:
+            images, targets = next(it)
+        except StopIteration:
+            it = iter(loader)
+            images, targets = next(it)
+        t.append(time.perf_counter())
+        loss = seg.losses(images, targets)["L_seg"]
+        t.append(time.perf_counter())
+        opt.zero_grad()
+        loss.backward()
+        t.append(time.perf_counter())
+        opt.step()
+        t.append(time.perf_counter())
+        if step:
+            for k, a, b in zip(parts, t[:-1], t[1:]):
+                parts[k] += b - a
+    total = sum(parts.values())
+    print(f"{data}: {len(train)} training frames (index {index_s:.1f} s), batch {cfg.batch_size}, "
+          f"{cfg.segmenter.backbone} at {size} px, {cfg.num_workers} workers, {torch.get_num_threads()} threads")
+    print(f"pretrain step, mean of {steps}: {total / steps:.3f} s = " + ", ".join(
+        f"{k} {v / steps:.3f} s ({100 * v / total:.0f}%)" for k, v in parts.items()))
+
+    gt = ground_truth_coco(data, cfg.eval_split, every=cfg.eval_every)
+    timing = {"detect": 0.0, "score": 0.0}
+    real_coco_ap = segmentation.coco_ap
+
+    def timed_ap(*a, **kw):
+        t1 = time.perf_counter()
+        try:
+            return real_coco_ap(*a, **kw)
+        finally:
+            timing["score"] += time.perf_counter() - t1
+
+    segmentation.coco_ap = timed_ap
+    seg.eval()
+    t1 = time.perf_counter()
+    segmentation.evaluate_detector(_detect_fn(seg), data, gt, size, progress=False)
+    timing["detect"] = time.perf_counter() - t1 - timing["score"]
+    segmentation.coco_ap = real_coco_ap
+    print(f"AP evaluation ({cfg.eval_split}, {len(gt['images'])} frames, {len(gt['annotations'])} objects, "
+          f"this model after {steps} steps): detection {timing['detect']:.1f} s, COCO scoring {timing['score']:.1f} s; "
+          f"pretrain-seg runs it twice (before and after training)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=None, help="profile opa pretrain-seg on this dataset's pseudo labels")
+    ap.add_argument("--config", default="configs/pretrain-seg-cpu.yaml", help="with --data: the pretrain-seg config")
+    ap.add_argument("overrides", nargs="*", metavar="key=value", help="with --data: config overrides")
     ap.add_argument("--backbones", default="resnet18,resnet50")
     ap.add_argument("--sizes", default="112,128")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--proposals-detect", type=int, default=SegmenterConfig.proposals_detect)
     args = ap.parse_args()
+    if args.data:
+        profile_pretrain(args.data, args.config, args.overrides, max(args.steps, 1))
+        return
     print(f"batch {args.batch}, {args.steps} timed calls after 1 warm-up, random init, "
           f"{torch.get_num_threads()} threads, proposals_detect {args.proposals_detect}")
     print(f"{'backbone':<10} {'size':>5} {'train step':>11} {'detect':>9} {'detect+bwd':>11}   (ms per call)")

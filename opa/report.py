@@ -169,7 +169,18 @@ def build_report(run: str | Path, out: str | Path | None = None) -> Path:
                 for when in ("before", "after") if when in ev for name in ("all", "static", "moving")]
         parts.append(f"<p>COCO AP on the {html.escape(ev['split'])} split against ground truth:</p>"
                      + _table(["", "objects", "count", "box AP50", "mask AP", "mask AP50"], rows))
-    figs = sorted((seg_dir / "viz").glob("detections_*.png"))
+        rounds = [e for e in ev.get("rounds", []) if "after" in e]
+        if len(rounds) > 1:  # self-training: what each round added and what it gave
+            rows = [[f"{e['round']}", f"{e.get('self_training', {}).get('added', 0)}", f"{e['train_images']}",
+                     f"{e['steps']}", f"{e['seconds'] / 60:.1f}"]
+                    + [fmt(e["after"][name]["mask"]["AP50"], 3) for name in ("all", "static", "moving")]
+                    for e in rounds]
+            parts.append("<p>Self-training rounds (mask AP50 after each round):</p>" + _table(
+                ["round", "self-labelled masks added", "training frames", "steps", "minutes", "all", "static",
+                 "moving"], rows))
+    last_round = sorted(seg_dir.glob("round*/viz"), key=lambda p: int(p.parent.name[5:] or 0))
+    figs = sorted((seg_dir / "viz").glob("detections_*.png")) or (
+        sorted(last_round[-1].glob("detections_*.png")) if last_round else [])
     parts.extend(_img(p, f"before | after: {p.stem}") for p in figs[:4])
     if not figs:
         parts.append(_missing("segmenter figures", "opa pretrain-seg DATA --out DIR (with viz > 0)"))

@@ -34,8 +34,31 @@ class RunConfig:
 
 
 @dataclass
+class SelfTrainConfig:
+    """Self-training rounds after the first (``opa pretrain-seg --rounds K``), beyond the paper (after MOD-UV)."""
+
+    score: float = option(0.8, "a detection of the last round's segmenter joins the next round's labels at or "
+                               "above this score")
+    overlap: float = option(0.3, "... and when no motion mask covers more than this share of it (it is then an "
+                                 "object motion never showed, usually a static one)")
+    every: int = option(2, "label every k-th training frame; the next round trains on those frames only, so no "
+                           "frame teaches that an unlabelled static object is background")
+    steps: int | None = option(None, "steps of each later round, fine-tuning the last round's weights (unset: steps)")
+
+    def __post_init__(self) -> None:
+        if not 0 < self.score <= 1 or not 0 <= self.overlap <= 1 or self.every < 1:
+            raise ValueError(f"self_train: 0 < score <= 1, 0 <= overlap <= 1 and every >= 1 needed, got "
+                             f"{self.score}, {self.overlap}, {self.every}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"self_train.steps must be >= 1, got {self.steps}")
+
+
+@dataclass
 class PretrainSegConfig(RunConfig):
     segmenter: SegmenterConfig = field(default_factory=SegmenterConfig)
+    rounds: int = option(1, "training rounds: 1 is the paper (motion labels only); each further round adds the "
+                            "last round's confident detections that no motion mask covers (self_train.*)")
+    self_train: SelfTrainConfig = field(default_factory=SelfTrainConfig)
     steps: int = option(1500, "optimisation steps (the authors: 3000 at batch 2)")
     batch_size: int = option(4, "images per step")
     optimizer: Literal["sgd", "adam"] = option("adam", "adam (AdamW), or sgd with momentum 0.9 (Detectron2's)")
@@ -49,6 +72,10 @@ class PretrainSegConfig(RunConfig):
     eval_split: str = option("test", "split scored against ground truth after training")
     eval_every: int = option(2, "score every k-th frame of the eval split")
     viz: int = option(6, "test frames drawn before/after training (the paper's Fig. 5)")
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1:
+            raise ValueError(f"rounds must be >= 1, got {self.rounds}")
 
 
 @dataclass

@@ -39,3 +39,58 @@ def test_pretrain_writes_segmenter_scores_and_figures_then_resumes(tiny_labels, 
     pretrain_segmenter(tiny_labels, out, _cfg(steps=6), log=messages.append)
     assert any("resuming from step 4" in m for m in messages)
     assert torch.load(out / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 6
+
+
+def test_self_labels_add_confident_detections_that_no_motion_mask_covers(tmp_path):
+    import numpy as np
+
+    from opa.data import store
+    from opa.run_config import SelfTrainConfig
+    from opa.segmenter import Detections
+    from opa.training.self_train import self_labels
+
+    frames = [np.full((64, 64, 3), 90, np.uint8) for _ in range(4)]
+    store.write_video(tmp_path, "v", frames, {"split": "train", "source": "test"})
+    moving = np.zeros((64, 64), bool)
+    moving[10:30, 10:30] = True
+    images = [{"id": t + 1, "file_name": f"videos/v/frames/{t:05d}.png", "width": 64, "height": 64, "video": "v",
+               "frame": t} for t in range(4)]
+    base = {"info": {"description": "motion"}, "categories": [{"id": 1, "name": "object"}], "images": images,
+            "annotations": [{"id": t + 1, "image_id": t + 1, "category_id": 1, "segmentation": store.encode_mask(moving),
+                             "area": 400, "bbox": [10, 10, 20, 20], "iscrowd": 0} for t in range(4)]}
+
+    def detect(batch):  # per frame: the moving object again, a static one, and an unsure one
+        boxes = torch.tensor([[10.0, 10, 30, 30], [40, 40, 60, 60], [40, 5, 60, 20]])
+        return [Detections(boxes=boxes, scores=torch.tensor([0.99, 0.9, 0.5]), masks=torch.ones(3, 28, 28),
+                           features=torch.zeros(3, 256, 14, 14)) for _ in range(len(batch))]
+
+    coco = self_labels(tmp_path, base, detect, 64, SelfTrainConfig(score=0.8, overlap=0.3, every=2), round_=1)
+    assert [im["frame"] for im in coco["images"]] == [0, 2]  # only the self-labelled frames are kept
+    by_source = {s: [a for a in coco["annotations"] if a["source"] == s] for s in ("motion", "self")}
+    assert len(by_source["motion"]) == 2 and len(by_source["self"]) == 2  # the static object, once per frame
+    assert all(a["bbox"][:2] == [40.0, 40.0] and abs(a["score"] - 0.9) < 1e-6 for a in by_source["self"])
+    info = coco["info"]["self_training"]
+    assert info["round"] == 2 and info["added"] == 2 and info["score"] == 0.8 and info["overlap"] == 0.3
+    assert len({a["id"] for a in coco["annotations"]}) == 4
+
+
+def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
+    from opa.run_config import SelfTrainConfig
+
+    out = tmp_path / "seg"
+    cfg = _cfg(rounds=2, viz=0, self_train=SelfTrainConfig(score=0.01, overlap=1.0, every=2, steps=2))
+    report = pretrain_segmenter(tiny_labels, out, cfg, log=lambda m: None)
+    ev = json.loads((out / "eval.json").read_text())
+    assert [e["round"] for e in ev["rounds"]] == [1, 2] and [e["steps"] for e in ev["rounds"]] == [4, 2]
+    for e in ev["rounds"]:
+        assert set(e["after"]) >= {"all", "static", "moving"}
+    labels = json.loads((out / "round2" / "labels_train.json").read_text())
+    st = labels["info"]["self_training"]
+    assert st["added"] == sum(a["source"] == "self" for a in labels["annotations"]) == ev["rounds"][1]["self_training"]["added"]
+    assert (out / "segmenter.pt").read_bytes() == (out / "round2" / "segmenter.pt").read_bytes()
+    assert report["mask_AP50"] == ev["after"]["all"]["mask"]["AP50"] == ev["rounds"][1]["mask_AP50"]
+    assert torch.load(out / "round2" / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 2
+
+    messages = []  # finished rounds are not trained again
+    pretrain_segmenter(tiny_labels, out, cfg, log=messages.append)
+    assert sum("already trained" in m for m in messages) == 2 and not any("resuming" in m for m in messages)

@@ -164,7 +164,7 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     steps = len(outs)
     centre: list[list[float]] = [[] for _ in range(steps)]
     iou: list[list[float]] = [[] for _ in range(steps)]
-    matched, total = 0, 0
+    matched, total, entities = 0, 0, 0
     t0 = context - 1
     for b in range(gt["boxes"].shape[0]):
         vis0 = gt["visible"][b, t0] & gt["valid"][b]
@@ -172,6 +172,7 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
         pairs = match_objects(inp, outs[0]["valid"][b], gt["boxes"][b, t0], vis0)
         matched += len(pairs)
         total += int(vis0.sum())
+        entities += int(outs[0]["valid"][b].sum())
         for k, out in enumerate(outs):
             t = t0 + 1 + k
             for e, o in pairs:
@@ -186,7 +187,7 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
                     g = gt["masks"][b, t, o].bool()
                     union = (m | g).sum()
                     iou[k].append(float((m & g).sum() / union) if union > 0 else 0.0)
-    return {"centre": centre, "iou": iou, "matched": [matched], "objects": [total]}
+    return {"centre": centre, "iou": iou, "matched": [matched], "objects": [total], "entities": [entities]}
 
 
 # ---- the evaluation -----------------------------------------------------------------------
@@ -259,12 +260,14 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
             if gt is not None and "boxes_in" in outs[0]:
                 errs = object_errors(outs, gt, clips.context, frames.shape[-1])
                 acc = objects.setdefault(name, {"centre": [[] for _ in range(steps)],
-                                                "iou": [[] for _ in range(steps)], "matched": [], "objects": []})
+                                                "iou": [[] for _ in range(steps)], "matched": [], "objects": [],
+                                                "entities": []})
                 for key in ("centre", "iou"):
                     for k in range(steps):
                         acc[key][k].extend(errs[key][k])
                 acc["matched"] += errs["matched"]
                 acc["objects"] += errs["objects"]
+                acc["entities"] += errs["entities"]
             if need:
                 draw["frames"][name].extend(
                     np.stack([to_uint8(context[i])] + [to_uint8(p) for p in pred[i]]) for i in range(need))
@@ -291,6 +294,8 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
             o = objects[name]
             entry["objects"] = {
                 "matched": sum(o["matched"]), "objects": sum(o["objects"]),
+                # Valid entities at the input frame; those matching no object are false (background, parts).
+                "entities": sum(o["entities"]), "false_entities": sum(o["entities"]) - sum(o["matched"]),
                 "centre_error_px": [_list_summary(c) for c in o["centre"]],
                 "mask_iou": [_list_summary(c) for c in o["iou"]],
             }
@@ -361,5 +366,7 @@ def format_table(report: dict[str, Any], markdown: bool = True) -> str:
         for n, o in obj.items():
             ce = ", ".join(fmt(s["mean"], 2) for s in o["centre_error_px"])
             iou = ", ".join(fmt(s["mean"], 3) for s in o["mask_iou"])
-            lines.append(f"- {n}: {o['matched']}/{o['objects']} objects matched; centre error {ce}; mask IoU {iou}")
+            false = f", {o['false_entities']} of {o['entities']} entities false" if "entities" in o else ""
+            lines.append(f"- {n}: {o['matched']}/{o['objects']} objects matched{false}; centre error {ce}; "
+                         f"mask IoU {iou}")
     return "\n".join(lines)

@@ -10,6 +10,7 @@ static ones included, before and after training.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,8 @@ from opa import config as config_lib
 from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco, load_image
 from opa.data.store import Store
 from opa.evaluation.segmentation import binary_masks, evaluate_detector, format_ap, mean_ap
-from opa.io import atomic_torch_save, atomic_write_json, read_image, read_json, write_image
+from opa.checkpoint import read_torch_file
+from opa.io import atomic_torch_save, atomic_write_bytes, atomic_write_json, read_image, read_json, write_image
 from opa.run_config import PretrainSegConfig  # noqa: F401 (defined below the loops; re-exported)
 from opa.segmenter import Segmenter, build_segmenter
 from opa.training.checkpoint_io import AtomicCheckpointIO
@@ -131,20 +133,20 @@ def _detect_fn(segmenter: Segmenter):
     return detect
 
 
-def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig, log=print) -> dict[str, Any]:
-    """Train on ``root``'s pseudo labels, write checkpoints, the segmenter, AP before/after and figures."""
-    root, out = Path(root), Path(out)
+def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, init: Path | None,
+                 log=print) -> dict[str, Any]:
+    """One round: train on ``labels`` (from ``init``'s weights, else from cfg.segmenter.init), write checkpoints,
+    ``segmenter.pt``, AP before/after and figures into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    config_lib.save(cfg, out / "config.yaml")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
 
     size = cfg.segmenter.image_size
     videos = _train_videos(root, cfg.train_videos)
-    train = CocoInstances(root, label_file(root, "train"), size, videos=videos, skip_empty=cfg.skip_empty)
+    train = CocoInstances(root, labels, size, videos=videos, skip_empty=cfg.skip_empty)
     val_path = label_file(root, "val")
     val = CocoInstances(root, val_path, size) if val_path.is_file() else None
     if len(train) == 0:
-        raise ValueError(f"{label_file(root, 'train')}: no training images")
+        raise ValueError(f"{labels}: no training images")
     gen = torch.Generator().manual_seed(cfg.seed)
     train_loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, drop_last=len(train) > cfg.batch_size,
                               collate_fn=collate_instances, num_workers=cfg.num_workers, generator=gen)
@@ -152,6 +154,9 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
                              num_workers=cfg.num_workers) if val is not None and len(val) else None)
 
     module = SegmenterModule(cfg)
+    if init is not None:
+        module.segmenter.load_state_dict(read_torch_file(init, "a segmenter (opa pretrain-seg's segmenter.pt)")
+                                         ["state_dict"])
     has_gt = any(r.has_gt for r in Store(root).videos(cfg.eval_split))
     gt = ground_truth_coco(root, cfg.eval_split, every=cfg.eval_every) if has_gt else None
     viz_images = _viz_images(gt, cfg.viz, cfg.seed) if gt else []
@@ -213,3 +218,76 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
         write_index(out / "viz" / "index.html", "Detections before and after segmenter training", items)
     report["mask_AP50"] = mean_ap(report["after"]) if "after" in report else None
     return report
+
+
+def _round_entry(r: int, report: dict[str, Any], labels: Path, steps: int, seconds: float,
+                 self_training: dict[str, Any] | None) -> dict[str, Any]:
+    """What eval.json's ``rounds`` holds per round: AP over all, static and moving objects after it."""
+    entry: dict[str, Any] = {"round": r, "labels": str(labels), "steps": steps, "seconds": round(seconds, 1),
+                             "train_images": report["train_images"], "mask_AP50": report.get("mask_AP50")}
+    if "after" in report:
+        entry["after"] = report["after"]
+    if self_training is not None:
+        entry["self_training"] = self_training
+    return entry
+
+
+def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig, log=print) -> dict[str, Any]:
+    """Train the segmenter on ``root``'s pseudo labels, in ``cfg.rounds`` rounds; returns the last round's report.
+
+    One round (the paper) trains in ``out`` itself. With more, round r trains
+    in ``out/round<r>``; after it, its segmenter labels the training frames
+    (opa.training.self_train) and round r+1 fine-tunes its weights on those
+    labels. ``out/segmenter.pt`` is the last round's; ``out/eval.json`` holds
+    AP before training, after the last round, and per round under ``rounds``.
+    Every round resumes where it stopped; finished rounds are not rerun.
+    """
+    from opa.training.self_train import write_self_labels
+
+    root, out = Path(root), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config_lib.save(cfg, out / "config.yaml")
+    base = label_file(root, "train")
+    if cfg.rounds == 1:
+        t0 = time.perf_counter()
+        report = _train_round(root, out, cfg, base, None, log)
+        report["rounds"] = [_round_entry(1, report, base, cfg.steps, time.perf_counter() - t0, None)]
+        if (out / "eval.json").is_file():
+            atomic_write_json(out / "eval.json", {**read_json(out / "eval.json"), "rounds": report["rounds"]})
+        return report
+
+    rounds: list[dict[str, Any]] = []
+    labels, init, info, report = base, None, None, {}
+    for r in range(1, cfg.rounds + 1):
+        rdir = out / f"round{r}"
+        steps = cfg.steps if r == 1 else (cfg.self_train.steps or cfg.steps)
+        done = rdir / "round.json"
+        if done.is_file():
+            entry = read_json(done)
+            log(f"{rdir}: round {r} already trained (mask AP50 {entry.get('mask_AP50')})")
+        else:
+            log(f"round {r} of {cfg.rounds}: training on {labels}")
+            if r > 1 and "after" in rounds[-1] and not (rdir / "eval_before.json").is_file():
+                rdir.mkdir(parents=True, exist_ok=True)  # the last round's result: not scored twice
+                atomic_write_json(rdir / "eval_before.json", rounds[-1]["after"])
+            t0 = time.perf_counter()
+            report = _train_round(root, rdir, replace(cfg, steps=steps), labels, init, log)
+            entry = _round_entry(r, report, labels, steps, time.perf_counter() - t0, info)
+            atomic_write_json(done, entry)
+        rounds.append(entry)
+        init = rdir / "segmenter.pt"
+        if r < cfg.rounds:
+            seg = build_segmenter(cfg.segmenter)
+            seg.load_state_dict(read_torch_file(init, "a segmenter (opa pretrain-seg's segmenter.pt)")["state_dict"])
+            labels = out / f"round{r + 1}" / "labels_train.json"
+            info = write_self_labels(labels, root, base, _detect_fn(seg), cfg.segmenter.image_size,
+                                     cfg.self_train, r, log)
+    atomic_write_bytes(out / "segmenter.pt", init.read_bytes())
+    first = read_json(out / "round1" / "eval_before.json") if (out / "round1" / "eval_before.json").is_file() else None
+    if "after" in rounds[-1]:
+        atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, "before": first,
+                                              "after": rounds[-1]["after"], "rounds": rounds})
+        for e in rounds:
+            log(format_ap(e["after"], f"after round {e['round']} ({cfg.eval_split})"))
+    return {**report, "rounds": rounds, "mask_AP50": rounds[-1].get("mask_AP50"), "before": first,
+            "after": rounds[-1].get("after")}

@@ -82,7 +82,8 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
             it = iter(loader)
             images, targets = next(it)
         t.append(time.perf_counter())
-        loss = seg.losses(images, targets)["L_seg"]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision.startswith("bf16")):
+            loss = seg.losses(images, targets)["L_seg"]
         t.append(time.perf_counter())
         opt.zero_grad()
         loss.backward()
@@ -94,7 +95,8 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
                 parts[k] += b - a
     total = sum(parts.values())
     print(f"{data}: {len(train)} training frames (index {index_s:.1f} s), batch {cfg.batch_size}, "
-          f"{cfg.segmenter.backbone} at {size} px, {cfg.num_workers} workers, {torch.get_num_threads()} threads")
+          f"{cfg.segmenter.backbone} at {size} px, {cfg.num_workers} workers, {torch.get_num_threads()} threads, "
+          f"precision {cfg.precision}, roi_sampling {cfg.segmenter.roi_sampling}")
     print(f"pretrain step, mean of {steps}: {total / steps:.3f} s = " + ", ".join(
         f"{k} {v / steps:.3f} s ({100 * v / total:.0f}%)" for k, v in parts.items()))
 
@@ -112,7 +114,7 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
     segmentation.coco_ap = timed_ap
     seg.eval()
     t1 = time.perf_counter()
-    segmentation.evaluate_detector(_detect_fn(seg), data, gt, size, progress=False)
+    segmentation.evaluate_detector(_detect_fn(seg, cfg.precision), data, gt, size, progress=False)
     timing["detect"] = time.perf_counter() - t1 - timing["score"]
     segmentation.coco_ap = real_coco_ap
     print(f"AP evaluation ({cfg.eval_split}, {len(gt['images'])} frames, {len(gt['annotations'])} objects, "

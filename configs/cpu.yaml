@@ -3,9 +3,11 @@
 # Staged: the segmenter's outputs on every 2nd frame are cached, D and G take thousands of
 # cheap steps on them (70% of the wall time, the caching included), then joint training.
 schedule: staged
-staged: {share: 0.7, epoch_steps: 50}
+# The cache's segmenter passes run under bf16 autocast (about 2.5 x faster here: bench/segmenter.py).
+staged: {share: 0.7, epoch_steps: 50, cache: {bf16: true}}
 model:
-  segmenter: {backbone: resnet18, init: none, image_size: 112}
+  # roi_sampling 1: as configs/pretrain-seg-cpu.yaml trains it (one RoIAlign sample per bin).
+  segmenter: {backbone: resnet18, init: none, image_size: 112, roi_sampling: 1}
   dynamics: {latent: 64, hidden: 64, layers: 4}
   # F also sees the input pixels under each box (a residual on them): measured on 200 videos,
   # it beats copy-last at every step in 15 minutes; features alone lose at step 1.
@@ -25,15 +27,21 @@ model:
 clips: {size: 112, starts: random, stride: 2, context: 1, horizon: 3}
 val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
 optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99}
+# Without --segmenter, the segmenter is pre-trained first with configs/pretrain-seg-cpu.yaml's settings.
 pretrain:
-  segmenter: {backbone: resnet18, init: none, image_size: 112}
-  steps: 450
+  segmenter: {backbone: resnet18, init: none, image_size: 112, roi_sampling: 1}
+  precision: bf16-mixed
+  steps: 600
   batch_size: 4
   optimizer: adam
   lr: 0.0003
   warmup_steps: 50
-  val_every: 150
+  val_every: 250
+  eval_every: 4
   viz: 6
+  curve_every: 150
+  rounds: 2
+  self_train: {score: 0.8, overlap: 0.3, every: 2, steps: 250}
 max_epochs: 200
 max_minutes: 15
 batch_size: 4

@@ -1,17 +1,31 @@
-# Segmenter pre-training that finishes in about 10 minutes on a 2-core CPU.
+# Segmenter pre-training for a 2-core CPU: about 22 minutes, self-training included (600 steps: mask AP50
+# on 100 test frames was 0.19, 0.43, 0.63, 0.66, 0.66 at 150, 300, 450, 600, 750 steps; README).
 # No pretrained weights are on such a machine, so the Mask R-CNN starts from random init.
+# bf16 autocast and one RoIAlign sample per bin make a step 2.3x faster here (1.63 -> 0.72 s)
+# (bench/segmenter.py --data DATA; RoIAlign's backward was the largest part of a step).
 segmenter:
   backbone: resnet18
   init: none
   image_size: 112
-steps: 450
+  roi_sampling: 1
+precision: bf16-mixed
+steps: 600
 batch_size: 4
 optimizer: adam
 lr: 0.0003
 warmup_steps: 50
 grad_clip: 10.0
 skip_empty: true
-val_every: 150
+val_every: 250
 eval_split: test
-eval_every: 2
+eval_every: 4
 viz: 6
+curve_every: 150
+curve_frames: 100
+# Round 2 fine-tunes on round 1's confident detections of objects motion never showed.
+rounds: 2
+self_train:
+  score: 0.8
+  overlap: 0.3
+  every: 2
+  steps: 250

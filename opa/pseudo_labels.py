@@ -94,6 +94,10 @@ class PseudoLabelConfig:
     min_area: float = option(200 / 112**2, "drop components smaller than this fraction of the image "
                                            "(the authors' 200 px at 112)")
     connectivity: int = option(8, "pixel connectivity of components: 4 or 8")
+    flow_size: int | None = option(None, "compute flow at this resolution (e.g. the stored 224 px) and average it "
+                                         "down to size: finer flow for small objects; unset: at size")
+    gap: int = option(1, "flow from frame t to t+gap: slow motion adds up over gap frames and clears the threshold "
+                         "(masks stay frame t's; the last gap frames get none)")
     split: Literal["none", "motion"] = option("motion", "none: the paper's rule, one mask per moving component; "
                                                         "motion: touching movers separated (opa.motion_split)")
     motion_split: SplitConfig = field(default_factory=SplitConfig,
@@ -108,6 +112,8 @@ class PseudoLabelConfig:
             raise ValueError(f"threshold must be > 0 and min_area >= 0, got {self.threshold}, {self.min_area}")
         if self.split not in ("none", "motion"):
             raise ValueError(f"split must be none or motion, got {self.split!r}")
+        if self.gap < 1 or (self.flow_size is not None and self.flow_size < 8):
+            raise ValueError(f"gap must be >= 1 and flow_size >= 8 (or unset), got {self.gap}, {self.flow_size}")
         if self.connectivity not in (4, 8):
             raise ValueError(f"connectivity must be 4 or 8, got {self.connectivity}")
         self.splits = tuple(self.splits)  # a list from Python code compares equal to the saved, reloaded config
@@ -196,8 +202,23 @@ def _fingerprint(cfg: PseudoLabelConfig) -> dict[str, Any]:
     return d
 
 
+def flow_at_model_size(a: np.ndarray, b: np.ndarray, cfg: PseudoLabelConfig, flow: FlowFn) -> np.ndarray:
+    """Flow (size, size, 2) in model pixels between two stored frames, computed at ``cfg.flow_size`` (or size)."""
+    fs = cfg.flow_size or cfg.size
+    f = flow(resize_frame(a, fs), resize_frame(b, fs))
+    if fs == cfg.size:
+        return f
+    # Area-averaged down, and the vectors rescaled to model pixels.
+    return cv2.resize(f, (cfg.size, cfg.size), interpolation=cv2.INTER_AREA) * (cfg.size / fs)
+
+
+def pairs_of(num_frames: int, cfg: PseudoLabelConfig) -> int:
+    """Frames of a video that get pseudo masks: those with a frame ``gap`` later."""
+    return max(0, num_frames - cfg.gap)
+
+
 def label_video(st: store.Store, rec: store.VideoRecord, cfg: PseudoLabelConfig, flow: FlowFn) -> dict[str, Any]:
-    """Pseudo masks of every frame t of one video that has a successor, from flow (t -> t+1).
+    """Pseudo masks of every frame t of one video that has a frame ``gap`` later, from flow (t -> t+gap).
 
     Forward flow lives on frame t's pixels, so its hulls are masks of frame t.
     Returns the per-video partial result: per frame the hulls at model
@@ -207,11 +228,11 @@ def label_video(st: store.Store, rec: store.VideoRecord, cfg: PseudoLabelConfig,
     scale = (rec.width / size, rec.height / size)
     frames: list[dict[str, Any]] = []
     flow_s = 0.0
-    nxt = resize_frame(st.read_frame(rec.name, 0), size)
-    for t in range(rec.num_frames - 1):
-        cur, nxt = nxt, resize_frame(st.read_frame(rec.name, t + 1), size)
+    stored = [st.read_frame(rec.name, t) for t in range(rec.num_frames)]
+    for t in range(pairs_of(rec.num_frames, cfg)):
+        cur = resize_frame(stored[t], size)
         t0 = time.perf_counter()
-        f = flow(cur, nxt)
+        f = flow_at_model_size(stored[t], stored[t + cfg.gap], cfg, flow)
         flow_s += time.perf_counter() - t0
         hulls = frame_hulls(f, cur, cfg)
         anns = []
@@ -271,7 +292,7 @@ def _label_split(st: store.Store, split: str, cfg: PseudoLabelConfig, get_flow: 
     for rec in bar:
         path = part_dir / f"{rec.name}.json"
         part = _read_partial(path)
-        if part is not None and part.get("config") == fp and part.get("pairs") == rec.num_frames - 1:
+        if part is not None and part.get("config") == fp and part.get("pairs") == pairs_of(rec.num_frames, cfg):
             resumed += 1
         else:
             redone += part is not None
@@ -546,7 +567,7 @@ def split_quality(st: store.Store, partials: list[dict[str, Any]], cfg: PseudoLa
         scale = (w / cfg.size, h / cfg.size)
         for fr in part["frames"]:
             t = fr["frame"]
-            objs_t, objs_t1 = gt["frames"][t], gt["frames"][t + 1]
+            objs_t, objs_t1 = gt["frames"][t], gt["frames"][t + cfg.gap]
             pseudo = [store.decode_mask(a["segmentation"]) for a in fr["annotations"]]
             frame = st.read_frame(part["video"], t) if cfg.split != "none" else None
             tally_frame(tally, pseudo, objs_t, objs_t1, cfg, w, h, frame)
@@ -671,8 +692,8 @@ def write_viz(st: store.Store, all_partials: dict[str, list[dict[str, Any]]], cf
     paths = []
     for split, part, fr in _viz_choices(all_partials, n):
         name, t = part["video"], fr["frame"]
-        a, b = st.read_frame(name, t), st.read_frame(name, t + 1)
-        flow = get_flow()(resize_frame(a, cfg.size), resize_frame(b, cfg.size))
+        a, b = st.read_frame(name, t), st.read_frame(name, t + cfg.gap)
+        flow = flow_at_model_size(a, b, cfg, get_flow())
         masks = [store.decode_mask(ann["segmentation"]) for ann in fr["annotations"]]
         fig = render_figure(a, b, flow, masks, cfg.threshold_px)
         paths.append(atomic_write_bytes(out_dir / f"{split}-{name}-{t:05d}.png", encode_png(fig)))

@@ -39,10 +39,13 @@ from opa.dynamics import DynamicsConfig
 from opa.generator import GeneratorConfig
 from opa.pseudo_labels import PseudoLabelConfig
 from opa.segmenter import SegmenterConfig
+from opa.run_config import SelfTrainConfig
+from opa.training.cache import CacheConfig
 from opa.training.pretrain_seg import PretrainSegConfig
 from opa.training.train import OptimConfig, StagedConfig, TrainConfig
 
-_SEG = SegmenterConfig(backbone="resnet18", init="none", image_size=112)
+# One RoIAlign sample per bin: the CPU's training step is dominated by RoIAlign's backward (bench/segmenter.py).
+_SEG = SegmenterConfig(backbone="resnet18", init="none", image_size=112, roi_sampling=1)
 
 
 def _train_defaults() -> TrainConfig:
@@ -56,7 +59,7 @@ def _train_defaults() -> TrainConfig:
         clips=ClipConfig(size=112, starts="random", stride=2, context=1, horizon=3),
         val_clips=ClipConfig(size=112, starts="fixed", start=4, stride=2, context=1, horizon=3),
         optim=OptimConfig(lr_dynamics=1e-3, lr_generator=1e-3, lr_segmenter=1e-4, decay=0.99),
-        schedule="staged", staged=StagedConfig(share=0.7, epoch_steps=50),
+        schedule="staged", staged=StagedConfig(share=0.7, epoch_steps=50, cache=CacheConfig(bf16=True)),
         max_epochs=200, batch_size=4, log_images=4, accelerator="cpu")
 
 
@@ -68,8 +71,9 @@ class QuickstartConfig:
                                                                 splits="0,0,1", look="unseen"))
     pseudo_label: PseudoLabelConfig = field(default_factory=PseudoLabelConfig)
     pretrain: PretrainSegConfig = field(default_factory=lambda: PretrainSegConfig(
-        segmenter=_SEG, steps=150, batch_size=4, lr=3e-4, warmup_steps=30, val_every=75, viz=4,
-        accelerator="cpu"))
+        segmenter=_SEG, steps=300, batch_size=4, lr=3e-4, warmup_steps=30, val_every=100, viz=4,
+        accelerator="cpu", precision="bf16-mixed", rounds=2,
+        self_train=SelfTrainConfig(score=0.8, overlap=0.3, every=2, steps=100)))
     train: TrainConfig = field(default_factory=_train_defaults)
     evaluate: EvalConfig = field(default_factory=EvalConfig)
     opa_minutes: float = option(7.0, "wall-time budget of OPA's joint training")

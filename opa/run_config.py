@@ -72,8 +72,14 @@ class PretrainSegConfig(RunConfig):
     eval_split: str = option("test", "split scored against ground truth after training")
     eval_every: int = option(2, "score every k-th frame of the eval split")
     viz: int = option(6, "test frames drawn before/after training (the paper's Fig. 5)")
+    curve_every: int = option(0, "every this many steps, mask AP50 on curve_frames eval frames into OUT/ap_curve.json "
+                                 "(AP against steps and minutes, to choose a step budget); 0: off")
+    curve_frames: int = option(100, "eval-split frames (evenly spaced) scored for the AP curve")
 
     def __post_init__(self) -> None:
+        if self.curve_every < 0 or self.curve_frames < 1:
+            raise ValueError(f"curve_every must be >= 0 and curve_frames >= 1, got {self.curve_every}, "
+                             f"{self.curve_frames}")
         if self.rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
 

@@ -105,6 +105,9 @@ class SegmenterConfig:
     proposals_detect: int = option(
         300, "RPN proposals per image scored by the box head in detect() (torchvision: 1000 at 800 px, 150 at 320 px)")
     rois_per_image: int = option(128, "RoIs sampled per image for the box and mask losses (authors: 128)")
+    roi_sampling: int = option(2, "RoIAlign samples per bin side (torchvision's 2). On a CPU, RoIAlign's backward "
+                                  "is the largest part of a training step; 1 does a quarter of its work, and at "
+                                  "112 px a bin spans under one feature cell anyway")
     detections_per_image: int = option(10, "most detections per image")
     score_thresholds: tuple[float, ...] = option(
         (0.7, 0.5, 0.3, 0.05, 0.0), "score thresholds tried in turn until an image has a detection (authors' fallback)")
@@ -123,7 +126,7 @@ class SegmenterConfig:
             raise ValueError("anchor_sizes and aspect_ratios must be non-empty and positive")
         if self.backbone != "mobilenet_v3" and len(self.anchor_sizes) != len(_RESNET_LEVELS):
             raise ValueError(f"anchor_sizes needs one size per FPN level ({len(_RESNET_LEVELS)}), got {self.anchor_sizes}")
-        for name in ("proposals_train", "proposals_detect", "rois_per_image", "detections_per_image"):
+        for name in ("proposals_train", "proposals_detect", "rois_per_image", "detections_per_image", "roi_sampling"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0.0 < self.nms_thresh <= 1.0:
@@ -494,8 +497,8 @@ def _build_model(cfg: SegmenterConfig) -> MaskRCNN:
         rpn_pre_nms_top_n_test=_PRE_NMS_PER_LEVEL,
         rpn_post_nms_top_n_train=cfg.proposals_train,
         rpn_post_nms_top_n_test=cfg.proposals_train,
-        box_roi_pool=MultiScaleRoIAlign(featmap_names=pooled, output_size=7, sampling_ratio=2),
-        mask_roi_pool=MultiScaleRoIAlign(featmap_names=pooled, output_size=14, sampling_ratio=2),
+        box_roi_pool=MultiScaleRoIAlign(featmap_names=pooled, output_size=7, sampling_ratio=cfg.roi_sampling),
+        mask_roi_pool=MultiScaleRoIAlign(featmap_names=pooled, output_size=14, sampling_ratio=cfg.roi_sampling),
         box_batch_size_per_image=cfg.rois_per_image,
         box_score_thresh=cfg.score_thresholds[-1],
         box_nms_thresh=cfg.nms_thresh,

@@ -78,7 +78,8 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
     from opa.run_config import SelfTrainConfig
 
     out = tmp_path / "seg"
-    cfg = _cfg(rounds=2, viz=0, self_train=SelfTrainConfig(score=0.01, overlap=1.0, every=2, steps=2))
+    cfg = _cfg(rounds=2, viz=0, self_train=SelfTrainConfig(score=0.01, overlap=1.0, every=2, steps=2),
+               curve_every=2, curve_frames=3, precision="bf16-mixed")
     report = pretrain_segmenter(tiny_labels, out, cfg, log=lambda m: None)
     ev = json.loads((out / "eval.json").read_text())
     assert [e["round"] for e in ev["rounds"]] == [1, 2] and [e["steps"] for e in ev["rounds"]] == [4, 2]
@@ -90,6 +91,9 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
     assert (out / "segmenter.pt").read_bytes() == (out / "round2" / "segmenter.pt").read_bytes()
     assert report["mask_AP50"] == ev["after"]["all"]["mask"]["AP50"] == ev["rounds"][1]["mask_AP50"]
     assert torch.load(out / "round2" / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 2
+    curve = json.loads((out / "round1" / "ap_curve.json").read_text())
+    assert [p["step"] for p in curve["points"]] == [2, 4] and curve["frames"] == 3
+    assert all(0 <= p["all"] <= 1 and p["seconds"] > 0 for p in curve["points"])
 
     messages = []  # finished rounds are not trained again
     pretrain_segmenter(tiny_labels, out, cfg, log=messages.append)

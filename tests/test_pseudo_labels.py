@@ -394,3 +394,22 @@ def test_raft_runs_with_weights_from_a_file(tmp_path):
     assert odd.shape == (130, 140, 2)
     with pytest.raises(ValueError, match="raft_large"):
         flow_fn(FlowConfig(backend="raft", raft_weights=str(path), raft_model="large"))
+
+
+def test_a_longer_gap_finds_slow_motion_and_flow_size_keeps_labels_at_model_size(tmp_path):
+    write_square_video(tmp_path, "slow", "train", n=6, step=1)  # 1 px a frame at 112: under the 1.12 px bar
+    store.write_manifest(tmp_path, source="test")
+    one = label_dataset(tmp_path, PseudoLabelConfig(splits=["train"]), log=lambda m: None)
+    assert one["quality"]["train"]["pseudo_masks"] == 0
+    two = label_dataset(tmp_path, PseudoLabelConfig(splits=["train"], gap=2), log=lambda m: None)
+    coco = read_json(tmp_path / "labels" / "pseudo_train.json")
+    assert [im["frame"] for im in coco["images"]] == [0, 1, 2, 3]  # frames with a frame 2 later
+    q = two["quality"]["train"]
+    assert q["pseudo_masks"] == 4 and q["moved"]["recall"] == 1.0 and q["moved"]["gt_objects"] == 4
+
+    # Flow at twice the model size (a 224 px video): the same masks, at model resolution.
+    big = tmp_path / "big"
+    write_square_video(big, "square", "train", scale=2)
+    store.write_manifest(big, source="test")
+    fine = label_dataset(big, PseudoLabelConfig(splits=["train"], flow_size=224), log=lambda m: None)
+    assert fine["quality"]["train"]["moved"]["recall"] == 1.0 and fine["quality"]["train"]["precision"] == 1.0

@@ -63,6 +63,22 @@ def test_cached_rollout_equals_the_live_segmenter(tiny_labels, segmenter_run, tm
         assert (w["I_hat"] - g["I_hat"]).abs().max() < 2e-3
 
 
+def test_bf16_cache_holds_close_detections_under_its_own_key(tiny_labels, segmenter_run, tmp_path):
+    """cache.bf16 runs the segmenter under bfloat16 autocast: its own cache, the same frames, close boxes."""
+    model = _model(segmenter_run)
+    clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
+    full = build_cache(model, tiny_labels, tmp_path / "a", CacheConfig(every=1, batch_size=3), log=QUIET)
+    half = build_cache(model, tiny_labels, tmp_path / "b", CacheConfig(every=1, batch_size=3, bf16=True), log=QUIET)
+    assert full.name != half.name  # a bf16 cache is never read as a float32 one
+    a = next(iter(DataLoader(CachedClips(full, "train", clips), batch_size=2)))
+    b = next(iter(DataLoader(CachedClips(half, "train", clips), batch_size=2)))
+    assert torch.equal(a["frames"], b["frames"]) and b["feats"].dtype == torch.float16
+    both = (a["count"] > 0) & (b["count"] > 0)
+    assert both.any()
+    top_a, top_b = a["boxes"][..., 0, :][both], b["boxes"][..., 0, :][both]
+    assert (top_a - top_b).abs().median() < 2.0  # pixels at 64 px: bf16 moves a box by little
+
+
 def test_cache_key_follows_the_segmenter_and_stale_caches_go(tiny_labels, segmenter_run, tmp_path):
     model = _model(segmenter_run)
     cfg = CacheConfig(every=3)

@@ -54,6 +54,8 @@ class CacheConfig:
                                      "of k); unset: the largest k the training and validation clips allow")
     batch_size: int = option(16, "frames per segmenter pass while caching")
     splits: tuple[str, ...] = option(("train", "val"), "splits cached (stage 1 trains on the first, validates on the second)")
+    bf16: bool = option(False, "run the segmenter under bfloat16 autocast while caching: about 2.5 x faster on a "
+                               "CPU with bf16 units (bench/segmenter.py); the cached arrays stay float32/float16")
 
 
 def cache_key(model: OPA, manifest: Path, cfg: CacheConfig) -> str:
@@ -64,6 +66,8 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig) -> str:
         h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     settings = {"segmenter": config_lib.to_dict(model.cfg.segmenter), "patch": model.cfg.dynamics.patch_size,
                 "oracle": model.oracle, "every": cfg.every, "splits": list(cfg.splits)}
+    if cfg.bf16:  # keys of caches made before the option existed stay valid
+        settings["bf16"] = True
     h.update(json.dumps(settings, sort_keys=True).encode())
     h.update(manifest.read_bytes())
     return h.hexdigest()[:16]
@@ -74,15 +78,17 @@ def _frames_of(rec: store.VideoRecord, every: int) -> list[int]:
 
 
 @torch.no_grad()
-def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | None, slots: int, patch: int
-             ) -> list[tuple[np.ndarray, ...]]:
+def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | None, slots: int, patch: int,
+             bf16: bool = False) -> list[tuple[np.ndarray, ...]]:
     """Per frame: boxes, scores, masks, feats (numpy) of its detections or, for the oracle, its ground truth."""
     out = []
     if gt is None:
-        for d in model.segmenter.detect(images):
+        with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=bf16):
+            dets = model.segmenter.detect(images)
+        for d in dets:
             n = min(len(d), slots)
-            out.append((d.boxes[:n].numpy(), d.scores[:n].numpy(), patch_mask(d.masks[:n], patch).numpy(),
-                        d.features[:n].numpy()))
+            out.append((d.boxes[:n].float().numpy(), d.scores[:n].float().numpy(),
+                        patch_mask(d.masks[:n].float(), patch).numpy(), d.features[:n].float().numpy()))
         return out
     # The oracle's entities are the ground-truth objects, one fixed slot each (encode_gt on every object).
     t, o = gt["visible"].shape
@@ -157,7 +163,7 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
                 arrays["frames"][r0:r0 + len(frames)] = frames
                 for c0 in range(0, len(frames), cfg.batch_size):
                     sub = None if gt is None else {k: v[c0:c0 + cfg.batch_size] for k, v in gt.items() if k != "ids"}
-                    found = _objects(model, images[c0:c0 + cfg.batch_size], sub, slots, patch)
+                    found = _objects(model, images[c0:c0 + cfg.batch_size], sub, slots, patch, cfg.bf16)
                     for i, (boxes, scores, masks, feats) in enumerate(found):
                         r, n = r0 + c0 + i, len(boxes)
                         arrays["count"][r] = n

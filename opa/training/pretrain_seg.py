@@ -6,6 +6,11 @@ L_seg = L_cls + L_box + L_mask + L_obj + L_reg). Lightning runs the loop:
 checkpoints, resume, progress bar, CSV logs. Afterwards the segmenter is
 scored against the simulator's ground truth with COCO AP over all objects,
 static ones included, before and after training.
+
+Beyond the paper, ``rounds`` > 1 self-trains (opa.training.self_train): each
+further round fine-tunes on the motion masks plus the last round's confident
+detections of objects motion never showed, and eval.json's ``rounds`` shows
+what each round gave.
 """
 from __future__ import annotations
 
@@ -78,6 +83,40 @@ class SegmenterModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
+class APCurve(L.Callback):
+    """Mask AP50 (all, static, moving objects) every ``every`` steps on a few eval frames, into ``path``.
+
+    The curve spans resumed sessions: points already in the file are kept, and
+    ``seconds`` counts training time since the round's first session began
+    (scoring time excluded).
+    """
+
+    def __init__(self, path: Path, root: Path, gt: dict[str, Any], every: int, frames: int, size: int,
+                 precision: str):
+        self.path, self.root, self.every, self.size, self.precision = path, root, every, size, precision
+        step = max(1, len(gt["images"]) // frames)
+        images = gt["images"][::step][:frames]
+        ids = {im["id"] for im in images}
+        self.gt = {**gt, "images": images, "annotations": [a for a in gt["annotations"] if a["image_id"] in ids]}
+        self.points: list[dict[str, Any]] = read_json(path)["points"] if path.is_file() else []
+        self.spent = self.points[-1]["seconds"] if self.points else 0.0
+        self.t0 = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if step % self.every or any(p["step"] == step for p in self.points):
+            return
+        seconds = self.spent + time.perf_counter() - self.t0
+        t1 = time.perf_counter()
+        ev = evaluate_detector(_detect_fn(module.segmenter, self.precision), self.root, self.gt, self.size,
+                               progress=False)
+        module.segmenter.train()
+        self.points.append({"step": step, "seconds": round(seconds, 1),
+                            **{k: ev[k]["mask"]["AP50"] for k in ("all", "static", "moving")}})
+        atomic_write_json(self.path, {"frames": len(self.gt["images"]), "metric": "mask AP50", "points": self.points})
+        self.t0 += time.perf_counter() - t1  # scoring is not training time
+
+
 def _train_videos(root: Path, n: int | None) -> list[str] | None:
     if n is None:
         return None
@@ -115,18 +154,22 @@ def _viz_images(gt: dict[str, Any], n: int, seed: int) -> list[dict[str, Any]]:
     return [gt["images"][i] for i in idx]
 
 
-def _detect_fn(segmenter: Segmenter):
+def _detect_fn(segmenter: Segmenter, precision: str = "32-true"):
     """detect() for COCO AP: scores down to 0.05 as COCO evaluations customarily keep.
 
     OPA itself uses the authors' fallback (0.7 first), which would leave AP only
-    the confident detections and understate it.
+    the confident detections and understate it. With a ``bf16`` precision the
+    detector runs under bfloat16 autocast, as it trained (2.5 x faster on a
+    CPU with bf16 units: bench/segmenter.py --data).
     """
     def detect(images: torch.Tensor):
         segmenter.eval()
         operating = segmenter.cfg
         segmenter.cfg = replace(operating, score_thresholds=(0.05, 0.0))
+        device = next(segmenter.parameters()).device
         try:
-            return segmenter.detect(images.to(next(segmenter.parameters()).device))
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision.startswith("bf16")):
+                return segmenter.detect(images.to(device))
         finally:
             segmenter.cfg = operating
 
@@ -167,7 +210,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     before_path = out / "eval_before.json"
     if gt is not None and not before_path.is_file():
         log(f"scoring the untrained segmenter on {len(gt['images'])} {cfg.eval_split} frames")
-        report["before"] = evaluate_detector(_detect_fn(module.segmenter), root, gt, size)
+        report["before"] = evaluate_detector(_detect_fn(module.segmenter, cfg.precision), root, gt, size)
         atomic_write_json(before_path, report["before"])
     elif gt is not None:
         report["before"] = read_json(before_path)
@@ -176,7 +219,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     if viz_images and not all(p.is_file() for p in before_files):
         with torch.no_grad():
             imgs = torch.stack([load_image(root, im["file_name"], size) for im in viz_images])
-            for p, pic in zip(before_files, _draw_detections(root, viz_images, size, _detect_fn(module.segmenter)(imgs))):
+            for p, pic in zip(before_files, _draw_detections(root, viz_images, size, _detect_fn(module.segmenter, cfg.precision)(imgs))):
                 write_image(p, pic)
 
     checkpoint = L.pytorch.callbacks.ModelCheckpoint(
@@ -184,9 +227,13 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
         save_top_k=1 if val_loader is not None else 0,
         monitor="val/L_seg" if val_loader is not None else None, mode="min", auto_insert_metric_name=False,
     )
+    callbacks: list[L.Callback] = [checkpoint]
+    if cfg.curve_every and gt is not None:
+        callbacks.append(APCurve(out / "ap_curve.json", root, gt, cfg.curve_every, cfg.curve_frames, size,
+                                 cfg.precision))
     trainer = L.Trainer(
         max_steps=cfg.steps, accelerator=cfg.accelerator, devices=cfg.devices, precision=cfg.precision,
-        callbacks=[checkpoint], logger=L.pytorch.loggers.CSVLogger(out, name="logs"),  # a new version per session
+        callbacks=callbacks, logger=L.pytorch.loggers.CSVLogger(out, name="logs"),  # a new version per session
         val_check_interval=min(cfg.val_every, len(train_loader)) if val_loader is not None else None,
         check_val_every_n_epoch=None if val_loader is not None else 1,
         limit_val_batches=25, log_every_n_steps=min(10, cfg.steps), enable_model_summary=False,
@@ -201,7 +248,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     atomic_torch_save({"config": config_lib.to_dict(cfg.segmenter), "state_dict": seg.state_dict()},
                       out / "segmenter.pt")
     if gt is not None:
-        report["after"] = evaluate_detector(_detect_fn(seg), root, gt, size)
+        report["after"] = evaluate_detector(_detect_fn(seg, cfg.precision), root, gt, size)
         atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, **report})
         log(format_ap(report["before"], f"before training ({cfg.eval_split}, {report['before']['images']} frames)"))
         log(format_ap(report["after"], f"after training ({cfg.eval_split})"))
@@ -210,7 +257,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     if viz_images:
         with torch.no_grad():
             imgs = torch.stack([load_image(root, im["file_name"], size) for im in viz_images])
-            after_pics = _draw_detections(root, viz_images, size, _detect_fn(seg)(imgs))
+            after_pics = _draw_detections(root, viz_images, size, _detect_fn(seg, cfg.precision)(imgs))
         items = []
         for k, (im, after) in enumerate(zip(viz_images, after_pics)):
             write_image(out / "viz" / f"detections_{k:02d}.png", grid([[read_image(before_files[k]), after]]))
@@ -280,7 +327,7 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
             seg = build_segmenter(cfg.segmenter)
             seg.load_state_dict(read_torch_file(init, "a segmenter (opa pretrain-seg's segmenter.pt)")["state_dict"])
             labels = out / f"round{r + 1}" / "labels_train.json"
-            info = write_self_labels(labels, root, base, _detect_fn(seg), cfg.segmenter.image_size,
+            info = write_self_labels(labels, root, base, _detect_fn(seg, cfg.precision), cfg.segmenter.image_size,
                                      cfg.self_train, r, log)
     atomic_write_bytes(out / "segmenter.pt", init.read_bytes())
     first = read_json(out / "round1" / "eval_before.json") if (out / "round1" / "eval_before.json").is_file() else None

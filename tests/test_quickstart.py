@@ -12,6 +12,7 @@ TINY = [
     "simulate.videos=5", "simulate.frames=12", "simulate.size=64", "simulate.max_height=3", "simulate.seed=3",
     "simulate.splits=0.6,0.2,0.2", "simulate.workers=1", "pseudo_label.size=64",
     f"pretrain.segmenter={TINY_SEG}", "pretrain.steps=2", "pretrain.batch_size=2", "pretrain.viz=1",
+    "pretrain.self_train.steps=1",
     f"train.model.segmenter={TINY_SEG}", "train.model.generator.hourglass_features=8", "train.model.entities=3",
     "train.clips.size=64", "train.val_clips.size=64", "train.max_steps=2", "train.batch_size=2",
     "evaluate.clips.size=64", "evaluate.samples=1", "pseudo_label_viz=1",

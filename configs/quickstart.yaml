@@ -1,6 +1,6 @@
 # opa quickstart's defaults (opa/quickstart.py holds them all; these are the ones most often changed).
-# About 22 minutes on a 2-core CPU: 80 simulated videos of 16 frames in the hard look (56 train / 8 val /
-# 16 test), a ResNet-18-FPN segmenter from random init pre-trained 150 steps, then OPA (7 min, staged),
+# About 25 minutes on a 2-core CPU: 80 simulated videos of 16 frames in the hard look (56 train / 8 val /
+# 16 test), a ResNet-18-FPN segmenter from random init pre-trained 300 + 100 steps (two rounds, bf16), then OPA (7 min, staged),
 # OPA-oracle (4 min, staged), no-factor and no-factor-GT (2 min each) trained with the CPU settings of
 # configs/cpu.yaml, evaluated with copy-last by the paper's protocol (112 px, frames 4, 6, 8, 10) on the
 # test split and on 16 videos of the unseen look (textures, lights and camera the hard look never draws).

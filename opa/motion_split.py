@@ -280,7 +280,7 @@ def split_moving(moving: np.ndarray, flow: np.ndarray, frame: np.ndarray, cfg: S
             out.extend(affine_parts(component, flow, cfg, cfg.min_part * min_area, rng))
             continue
         found = moving_regions(component, moving, regions, cfg, cfg.min_part * min_area)
-        covered = np.logical_or.reduce([m for _, m in found]) & component if found else component & False
+        covered = np.logical_or.reduce([m for _, m in found] + [np.zeros_like(component)]) & component
         if covered.sum() < cfg.cover * component.sum():  # regions do not explain it (a textured mover)
             out.append(component)
             continue

@@ -198,8 +198,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
 
     module = SegmenterModule(cfg)
     if init is not None:
-        module.segmenter.load_state_dict(read_torch_file(init, "a segmenter (opa pretrain-seg's segmenter.pt)")
-                                         ["state_dict"])
+        _load_weights(module.segmenter, init)
     has_gt = any(r.has_gt for r in Store(root).videos(cfg.eval_split))
     gt = ground_truth_coco(root, cfg.eval_split, every=cfg.eval_every) if has_gt else None
     viz_images = _viz_images(gt, cfg.viz, cfg.seed) if gt else []
@@ -267,6 +266,12 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     return report
 
 
+def _load_weights(segmenter: Segmenter, path: Path) -> Segmenter:
+    """A round's ``segmenter.pt`` weights into ``segmenter`` (the next round starts from them)."""
+    segmenter.load_state_dict(read_torch_file(path, "a segmenter (opa pretrain-seg's segmenter.pt)")["state_dict"])
+    return segmenter
+
+
 def _round_entry(r: int, report: dict[str, Any], labels: Path, steps: int, seconds: float,
                  self_training: dict[str, Any] | None) -> dict[str, Any]:
     """What eval.json's ``rounds`` holds per round: AP over all, static and moving objects after it."""
@@ -324,8 +329,7 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
         rounds.append(entry)
         init = rdir / "segmenter.pt"
         if r < cfg.rounds:
-            seg = build_segmenter(cfg.segmenter)
-            seg.load_state_dict(read_torch_file(init, "a segmenter (opa pretrain-seg's segmenter.pt)")["state_dict"])
+            seg = _load_weights(build_segmenter(cfg.segmenter), init)
             labels = out / f"round{r + 1}" / "labels_train.json"
             info = write_self_labels(labels, root, base, _detect_fn(seg, cfg.precision), cfg.segmenter.image_size,
                                      cfg.self_train, r, log)

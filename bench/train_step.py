@@ -1,6 +1,6 @@
 """Steps per second of stage 1 (D and G on cached segmenter outputs) beside the joint step, one run.
 
-    python bench/train_step.py [--config configs/cpu.yaml] [--steps 3] [--stage1-steps 20] [--batch 4]
+    python bench/train_step.py [--config configs/cpu.yaml] [--steps 3] [--stage1-steps 20] [--batch 4] [precision=32-true]
 
 Random clips at the config's resolution, random-init weights. The joint step is the
 paper's (Mask R-CNN forward and backward on the input frame with L_seg, forward on the
@@ -58,8 +58,13 @@ def main() -> None:
     objects = find_objects(model, frames1)
     opt1 = torch.optim.Adam([*model.dynamics.parameters(), *model.generator.parameters()], lr=1e-4)
 
+    # As Lightning runs them: a bf16 precision puts the forward passes under bfloat16 autocast.
+    def autocast():
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision.startswith("bf16"))
+
     def stage1_step():
-        terms, _ = model.cached_losses(frames1, objects)
+        with autocast():
+            terms, _ = model.cached_losses(frames1, objects)
         opt1.zero_grad()
         terms["L"].backward()
         opt1.step()
@@ -79,7 +84,8 @@ def main() -> None:
     model.generator.forward = _timed(times, "generator G", model.generator.forward)
 
     def joint_step():
-        terms, _ = model.losses(frames, targets)
+        with autocast():
+            terms, _ = model.losses(frames, targets)
         t = time.perf_counter()
         opt.zero_grad()
         terms["L"].backward()
@@ -94,7 +100,7 @@ def main() -> None:
     total = time.perf_counter() - start
     joint = total / args.steps
     print(f"{args.config}: {size} px, {t_len - 1} predicted steps, {cfg.model.segmenter.backbone} segmenter, "
-          f"{torch.get_num_threads()} threads")
+          f"precision {cfg.precision}, {torch.get_num_threads()} threads")
     print(f"{'':<14}{'batch':>6}{'s/step':>9}{'steps/s':>9}{'clips/s':>9}")
     print(f"{'stage 1':<14}{batch1:>6}{stage1:>9.3f}{1 / stage1:>9.2f}{batch1 / stage1:>9.1f}")
     print(f"{'joint':<14}{batch:>6}{joint:>9.3f}{1 / joint:>9.2f}{batch / joint:>9.1f}")

@@ -3,6 +3,9 @@
 # Staged: the segmenter's outputs on every 2nd frame are cached, D and G take thousands of
 # cheap steps on them (70% of the wall time, the caching included), then joint training.
 schedule: staged
+# bfloat16 autocast for every step (this CPU has AMX): stage-1 and joint steps both about 2 x faster
+# (bench/train_step.py: 1.14 -> 0.58 s and 5.08 -> 2.51 s); weights and evaluation stay float32.
+precision: bf16-mixed
 # The cache's segmenter passes run under bf16 autocast (about 2.5 x faster here: bench/segmenter.py).
 staged: {share: 0.7, epoch_steps: 50, cache: {bf16: true}}
 model:

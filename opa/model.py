@@ -265,9 +265,10 @@ class OPA(nn.Module):
         """x_seg, p_seg of a real future frame's detections, associated with the predicted entities."""
         b, n = pred.valid.shape
         p = self.cfg.dynamics.patch_size
-        t_boxes = torch.zeros_like(pred.boxes)
-        t_feats = torch.zeros_like(pred.feats)
-        t_masks = torch.zeros_like(pred.masks)
+        # Targets are data, in float32 even where D ran under bf16 autocast (precision: bf16-mixed).
+        t_boxes = torch.zeros_like(pred.boxes, dtype=torch.float32)
+        t_feats = torch.zeros_like(pred.feats, dtype=torch.float32)
+        t_masks = torch.zeros_like(pred.masks, dtype=torch.float32)
         matched = torch.zeros_like(pred.valid)
         for i, d in enumerate(dets):
             det_boxes = xyxy_to_cxcywh(d.boxes.float(), self.image_size)
@@ -277,8 +278,8 @@ class OPA(nn.Module):
             if ok.any():
                 j = idx[ok]
                 t_boxes[i, ok] = det_boxes[j]
-                t_feats[i, ok] = d.features[j].detach()
-                t_masks[i, ok] = patch_mask(d.masks[j].detach(), p)
+                t_feats[i, ok] = d.features[j].detach().float()
+                t_masks[i, ok] = patch_mask(d.masks[j].detach(), p).float()
                 matched[i, ok] = True
         return {"boxes": t_boxes, "feats": t_feats, "masks": t_masks, "matched": matched}
 

@@ -178,6 +178,18 @@ def test_staged_run_switches_to_joint_and_resumes_across_the_switch(tiny_labels,
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
+@pytest.mark.parametrize("method", ["opa", "opa-oracle"])
+def test_staged_run_trains_both_stages_under_bf16(tiny_labels, segmenter_run, tmp_path, method):
+    # configs/cpu.yaml trains under bf16 autocast: D's bf16 outputs meet float32 targets in both stages.
+    cfg = _cfg("precision=bf16-mixed", f"method={method}", "staged.epochs=1", "staged.epoch_steps=2",
+               "max_epochs=1", "log_images=0")
+    train(tiny_labels, tmp_path / "run", cfg, segmenter=segmenter_run, log=QUIET)
+    info = read_json(tmp_path / "run" / "run.json")
+    assert info["finished"] and info["stage"] == 2 and np.isfinite(info["metrics"]["val/mse"])
+    model = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.ckpt")
+    assert all(p.dtype == torch.float32 for p in model.parameters())  # weights stay float32
+
+
 def test_resume_without_a_checkpoint_is_a_fresh_run_with_its_segmenter(tiny_labels, segmenter_run, tmp_path):
     """--resume before the first checkpoint must load --segmenter, not train from a random one."""
     cfg = _cfg("schedule=joint", "max_steps=1", "log_images=0")

@@ -2,7 +2,7 @@
 # About 25 minutes on a 2-core CPU: 80 simulated videos of 16 frames in the hard look (56 train / 8 val /
 # 16 test), a ResNet-18-FPN segmenter from random init pre-trained 300 + 100 steps (two rounds, bf16), then OPA (7 min, staged),
 # OPA-oracle (4 min, staged), no-factor and no-factor-GT (2 min each) trained with the CPU settings of
-# configs/cpu.yaml, evaluated with copy-last by the paper's protocol (112 px, frames 4, 6, 8, 10) on the
+# configs/cpu.yaml (bf16 autocast), evaluated with copy-last and two ceilings by the paper's protocol (112 px, frames 4, 6, 8, 10) on the
 # test split and on 16 videos of the unseen look (textures, lights and camera the hard look never draws).
 simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
 unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
@@ -11,4 +11,6 @@ opa_minutes: 7.0
 oracle_minutes: 4.0
 nofactor_minutes: 2.0
 baselines: opa-oracle,nofactor,nofactor-gt
+# Scored, not trained: they read the true future, to say what moving object pixels could buy at best.
+ceilings: gt-shift,gt-shift-fill
 evaluate: {split: test, samples: 6}

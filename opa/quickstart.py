@@ -6,7 +6,8 @@ Stages, each skipped (or resumed) when its output is already there:
 2. pseudo-label it from optical flow                 -> OUT/data/labels
 3. pre-train the segmenter on the pseudo labels      -> OUT/runs/pretrain-seg
 4. train OPA, OPA-oracle, no-factor, no-factor-GT    -> OUT/runs/<method>
-5. evaluate them with copy-last on the test split    -> OUT/runs/opa/eval-test
+5. evaluate them with copy-last and the ceilings     -> OUT/runs/opa/eval-test
+   (gt-shift, gt-shift-fill) on the test split
 6. simulate a test set in a look training never saw  -> OUT/data-unseen
 7. evaluate them there too                           -> OUT/runs/opa/eval-unseen
 8. write the report                                  -> OUT/report.html
@@ -32,6 +33,7 @@ from opa import config as config_lib
 from opa.config import option
 from opa.data.clips import ClipConfig
 from opa.data.simulate import SimConfig
+from opa.evaluation.ceilings import CEILINGS
 from opa.evaluation.prediction import EvalConfig
 from opa.io import atomic_write_json, read_json
 from opa.model import LossConfig, ModelConfig
@@ -60,7 +62,7 @@ def _train_defaults() -> TrainConfig:
         val_clips=ClipConfig(size=112, starts="fixed", start=4, stride=2, context=1, horizon=3),
         optim=OptimConfig(lr_dynamics=1e-3, lr_generator=1e-3, lr_segmenter=1e-4, decay=0.99),
         schedule="staged", staged=StagedConfig(share=0.7, epoch_steps=50, cache=CacheConfig(bf16=True)),
-        max_epochs=200, batch_size=4, log_images=4, accelerator="cpu")
+        max_epochs=200, batch_size=4, log_images=4, accelerator="cpu", precision="bf16-mixed")
 
 
 @dataclass
@@ -80,6 +82,8 @@ class QuickstartConfig:
     oracle_minutes: float = option(4.0, "wall-time budget of opa-oracle")
     nofactor_minutes: float = option(2.0, "wall-time budget of nofactor and of nofactor-gt each")
     baselines: str = option("opa-oracle,nofactor,nofactor-gt", "baselines trained beside OPA (comma-separated)")
+    ceilings: str = option("gt-shift,gt-shift-fill", "ceilings scored beside them (they read the true future: "
+                                                    "what moving object pixels could buy at best; empty: none)")
     pseudo_label_viz: int = option(6, "Fig. 4 figures of the pseudo labels")
 
 
@@ -107,6 +111,10 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
         if b not in METHODS or b == "opa":
             raise ValueError(f"quickstart baselines: {b!r} is not one of {[m for m in METHODS if m != 'opa']}")
     methods = ["opa", *baselines]
+    ceilings = [c.strip() for c in cfg.ceilings.split(",") if c.strip()]
+    for c in ceilings:
+        if c not in CEILINGS:
+            raise ValueError(f"quickstart ceilings: {c!r} is not one of {list(CEILINGS)}")
     n_stages = 7 + len(methods)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
@@ -160,7 +168,7 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
         timed(f"train_{method}", lambda: train(data, run, tcfg, segmenter=seg, resume=resume, log=log))
         trained_now = True
 
-    wanted = ["opa", "copy-last", *baselines]
+    wanted = ["opa", "copy-last", *baselines, *ceilings]
 
     def evaluate_on(name: str, where: Path, ev_out: Path, step: int) -> dict[str, Any]:
         _stage(log, step, n_stages, f"evaluate on {where.name}'s {cfg.evaluate.split} split -> {ev_out}", t0)
@@ -171,7 +179,7 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
             if list(report["models"]) == wanted and same_cfg:
                 log(f"{ev_out / 'metrics.json'}: done already")
                 return report
-        result = timed(f"evaluate_{name}", lambda: evaluate_run(where, runs / "opa", ["copy-last", *baselines],
+        result = timed(f"evaluate_{name}", lambda: evaluate_run(where, runs / "opa", wanted[1:],
                                                                 ev_out, cfg.evaluate, log=log))
         return result["report"]
 

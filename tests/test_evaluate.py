@@ -33,6 +33,45 @@ def _eval_cfg(**kw) -> P.EvalConfig:
     return P.EvalConfig(clips=CLIPS, split="train", batch_size=2, samples=2, **kw)
 
 
+# ---- ceilings ----------------------------------------------------------------------------
+
+def _moving_square(shift: int = 6):
+    """A bright 6 px square on a two-tone background that moves right by ``shift`` px a frame."""
+    s, steps = 32, 2
+    bg = torch.zeros(3, s, s)
+    bg[:, :, s // 2:] = 0.3
+    frames, masks, centers = [], [], []
+    for t in range(steps + 1):
+        x0 = 4 + t * shift
+        m = torch.zeros(s, s, dtype=torch.bool)
+        m[10:16, x0:x0 + 6] = True
+        frames.append(torch.where(m, torch.ones(3, s, s), bg))
+        masks.append(m)
+        centers.append([x0 + 3.0, 13.0])
+    gt = {"masks": torch.stack(masks)[None, :, None], "centers": torch.tensor(centers)[None, :, None],
+          "visible": torch.ones(1, steps + 1, 1, dtype=torch.bool), "valid": torch.ones(1, 1, dtype=torch.bool)}
+    return torch.stack(frames)[None], gt
+
+
+def test_gt_shift_moves_the_object_and_fill_repaints_what_it_uncovered():
+    from opa.evaluation.ceilings import GroundTruthShift
+
+    frames, gt = _moving_square()
+    image, future = frames[:, 0], frames[:, 1:]
+    shifted = GroundTruthShift(fill=False).rollout(image, 2, {**gt, "future": future})
+    filled = GroundTruthShift(fill=True).rollout(image, 2, {**gt, "future": future})
+    for k in range(2):
+        truth = future[:, k]
+        copy_err = (image - truth).abs().sum(0).bool().sum()
+        shift_err = (shifted[k]["I_hat"] - truth).abs().amax(1) > 1e-4
+        # The moved square is where it truly is; only the pixels it left still show it.
+        uncovered = gt["masks"][0, 0, 0] & ~gt["masks"][0, k + 1, 0]
+        assert torch.equal(shift_err[0], uncovered) and shift_err.sum() < copy_err
+        assert torch.allclose(filled[k]["I_hat"], truth, atol=1e-4)  # pure translation: nothing left to miss
+    with pytest.raises(ValueError, match="true future"):
+        GroundTruthShift().rollout(image, 2, gt)
+
+
 # ---- metrics on known values -------------------------------------------------------------
 
 def test_mse_is_mean_per_pixel_on_unit_scale():
@@ -170,6 +209,11 @@ def test_evaluate_run_one_table_for_all_models(runs, tiny_labels, tmp_path):
 def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs, tiny_labels, tmp_path):
     with pytest.raises(ValueError, match="unknown baseline"):
         evaluate_run(tiny_labels, runs / "opa", ["cvp"], tmp_path, _eval_cfg(), log=QUIET)
+    # The ceilings need no checkpoint either, and never beat the truth they read: gt-shift-fill <= gt-shift.
+    rep = evaluate_run(tiny_labels, runs / "nofactor", ["copy-last", "gt-shift", "gt-shift-fill"], tmp_path / "c",
+                       _eval_cfg(), log=QUIET)["report"]["models"]
+    assert rep["gt-shift-fill"]["mse"]["mean"] <= rep["gt-shift"]["mse"]["mean"]
+    assert "| gt-shift | MSE / copy-last |" in (tmp_path / "c" / "metrics.md").read_text()
     with pytest.raises(FileNotFoundError, match="nope: no such checkpoint"):
         evaluate_run(tiny_labels, runs / "nofactor", ["nofactor-gt", "mine=" + str(tmp_path / "nope")],
                      tmp_path, _eval_cfg(), log=QUIET)

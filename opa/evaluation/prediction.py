@@ -249,7 +249,9 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
             if needs and (gt is None or (getattr(model, "oracle", False) and "masks" not in gt)):
                 raise ValueError(f"{name} needs ground truth ({'boxes and masks' if getattr(model, 'oracle', False) else 'boxes'}), "
                                  f"and the {cfg.split} clips of {root} have none")
-            outs = model.rollout(context, steps, gt)
+            # Ceilings (opa.evaluation.ceilings) read the true future; no model ever does.
+            seen = {**gt, "future": truth} if getattr(model, "needs_future", False) and gt is not None else gt
+            outs = model.rollout(context, steps, seen)
             pred = torch.stack([o["I_hat"] for o in outs], 1).float().clamp(0, 1)
             v = values[name]
             v["mse"].append(mse_per_step(pred, truth))

@@ -2,7 +2,8 @@
 
 A model is named by a checkpoint file, an exported model (``opa export``) or a run folder
 (``opa train --out``; its ``checkpoints/best.ckpt``, else ``last.ckpt``). Baselines are ``copy-last`` (no
-training), ``NAME=PATH``, or a bare ``NAME`` found as a run folder beside the
+training), the ceilings ``gt-shift`` and ``gt-shift-fill`` (``opa.evaluation.ceilings``: they read the true
+future, to bound what moving object pixels can buy), ``NAME=PATH``, or a bare ``NAME`` found as a run folder beside the
 evaluated run (``runs/opa`` and ``runs/nofactor``, as ``opa quickstart`` lays them out).
 """
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Any, Callable
 
 from opa import config as config_lib
 from opa.checkpoint import checkpoint_of, load_checkpoint, run_dir_of
+from opa.evaluation.ceilings import CEILINGS
 from opa.evaluation.figures import write_figures
 from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, finite_or_none, format_table
 from opa.io import atomic_write_json, atomic_write_text
@@ -30,8 +32,8 @@ def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tu
         name = name.strip()
         if not name:
             continue
-        if name == "copy-last" and not where:
-            out[name] = ("copy-last", None)
+        if (name == "copy-last" or name in CEILINGS) and not where:
+            out[name] = (name, None)
             continue
         if where:
             out[name] = ("", checkpoint_of(where))
@@ -42,7 +44,8 @@ def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tu
                                         f"`opa train DATA --model {name} --out {sibling}` or pass {name}=PATH")
             out[name] = ("", checkpoint_of(sibling))
         else:
-            raise ValueError(f"unknown baseline {name!r}: use copy-last, NAME=CHECKPOINT, or one of {METHODS}")
+            raise ValueError(f"unknown baseline {name!r}: use copy-last, {', '.join(CEILINGS)}, NAME=CHECKPOINT, "
+                             f"or one of {METHODS}")
     return {"__main__": ("", main), **out}
 
 
@@ -59,6 +62,9 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
     for name, (method, ckpt) in specs.items():
         if method == "copy-last":
             models[name], sources[name] = CopyLast(), None
+            continue
+        if method in CEILINGS:
+            models[name], sources[name] = CEILINGS[method](), None
             continue
         model = load_checkpoint(ckpt)
         key = model.method if name == "__main__" else name

@@ -51,9 +51,11 @@ def paste(patch: torch.Tensor, boxes: torch.Tensor, size: tuple[int, int]) -> to
     """
     m = patch.shape[0]
     h, w = size
-    cx, cy, bw, bh = boxes.unbind(-1)
+    # In float32 even under bf16 autocast: a bfloat16 transform misplaces a small box by ~0.3 px.
+    patch = patch.float()
+    cx, cy, bw, bh = boxes.float().unbind(-1)
     bw, bh = bw.clamp(min=1e-3), bh.clamp(min=1e-3)
-    theta = torch.zeros(m, 2, 3, dtype=patch.dtype, device=patch.device)
+    theta = torch.zeros(m, 2, 3, dtype=torch.float32, device=patch.device)
     # Output coordinate u in [-1, 1] samples the patch at (u - centre) / half-size.
     theta[:, 0, 0] = 1 / bw
     theta[:, 0, 2] = -(2 * cx - 1) / bw

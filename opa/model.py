@@ -109,22 +109,24 @@ def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: 
     b = len(dets)
     ref = dets[0].features
     c = ref.shape[1]
-    boxes = ref.new_zeros(b, n, 4)
+    # float32 whatever the segmenter ran in: under bf16 autocast its outputs are bfloat16, whose
+    # 8-bit mantissa would put box centres on a ~0.4 px grid at 112 px and round D's motion to it.
+    boxes = ref.new_zeros(b, n, 4, dtype=torch.float32)
     boxes[..., 2:] = 0.1  # padding: a small box, never drawn (valid is False)
-    feats = ref.new_zeros(b, n, c, patch, patch)
-    masks = ref.new_zeros(b, n, patch, patch)
+    feats = ref.new_zeros(b, n, c, patch, patch, dtype=torch.float32)
+    masks = ref.new_zeros(b, n, patch, patch, dtype=torch.float32)
     valid = torch.zeros(b, n, dtype=torch.bool, device=ref.device)
-    scores = ref.new_zeros(b, n)
+    scores = ref.new_zeros(b, n, dtype=torch.float32)
     for i, d in enumerate(dets):
         order = torch.argsort(d.scores.detach(), descending=True)[:n]
         k = len(order)
         if k == 0:
             continue
         boxes[i, :k] = xyxy_to_cxcywh(d.boxes[order].float(), image_size)
-        feats[i, :k] = d.features[order]
-        masks[i, :k] = patch_mask(d.masks[order], patch)
+        feats[i, :k] = d.features[order].float()
+        masks[i, :k] = patch_mask(d.masks[order], patch).float()
         valid[i, :k] = d.scores[order].detach() >= min_score
-        scores[i, :k] = d.scores[order].detach()
+        scores[i, :k] = d.scores[order].detach().float()
     return Entities(boxes, feats, masks, valid, scores)
 
 
@@ -206,7 +208,7 @@ class OPA(nn.Module):
         b, n = order.shape  # a given order may name any number of objects
         xyxy = cxcywh_to_xyxy(boxes, self.image_size)
         feats, _ = self.segmenter.patches(image, list(xyxy))
-        feats = feats.view(b, n, *feats.shape[1:])
+        feats = feats.view(b, n, *feats.shape[1:]).float()  # float32 under bf16 autocast too, as select_entities
         m = crop(masks.flatten(0, 1)[:, None], boxes.flatten(0, 1)[:, None], p).view(b, n, p, p)
         ent = Entities(boxes, feats * vis[..., None, None, None], m * vis[..., None, None], vis, vis.float())
         return ent, order

@@ -62,7 +62,7 @@ def test_gt_shift_moves_the_object_and_fill_repaints_what_it_uncovered():
     filled = GroundTruthShift(fill=True).rollout(image, 2, {**gt, "future": future})
     for k in range(2):
         truth = future[:, k]
-        copy_err = (image - truth).abs().sum(0).bool().sum()
+        copy_err = ((image - truth).abs().amax(1) > 1e-4).sum()
         shift_err = (shifted[k]["I_hat"] - truth).abs().amax(1) > 1e-4
         # The moved square is where it truly is; only the pixels it left still show it.
         uncovered = gt["masks"][0, 0, 0] & ~gt["masks"][0, k + 1, 0]
@@ -209,10 +209,10 @@ def test_evaluate_run_one_table_for_all_models(runs, tiny_labels, tmp_path):
 def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs, tiny_labels, tmp_path):
     with pytest.raises(ValueError, match="unknown baseline"):
         evaluate_run(tiny_labels, runs / "opa", ["cvp"], tmp_path, _eval_cfg(), log=QUIET)
-    # The ceilings need no checkpoint either, and never beat the truth they read: gt-shift-fill <= gt-shift.
+    # The ceilings need no checkpoint either; on falling blocks moving the objects beats copying them.
     rep = evaluate_run(tiny_labels, runs / "nofactor", ["copy-last", "gt-shift", "gt-shift-fill"], tmp_path / "c",
                        _eval_cfg(), log=QUIET)["report"]["models"]
-    assert rep["gt-shift-fill"]["mse"]["mean"] <= rep["gt-shift"]["mse"]["mean"]
+    assert rep["gt-shift-fill"]["mse"]["mean"] < rep["gt-shift"]["mse"]["mean"] < rep["copy-last"]["mse"]["mean"]
     assert "| gt-shift | MSE / copy-last |" in (tmp_path / "c" / "metrics.md").read_text()
     with pytest.raises(FileNotFoundError, match="nope: no such checkpoint"):
         evaluate_run(tiny_labels, runs / "nofactor", ["nofactor-gt", "mine=" + str(tmp_path / "nope")],

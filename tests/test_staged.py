@@ -178,16 +178,26 @@ def test_staged_run_switches_to_joint_and_resumes_across_the_switch(tiny_labels,
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
-@pytest.mark.parametrize("method", ["opa", "opa-oracle"])
-def test_staged_run_trains_both_stages_under_bf16(tiny_labels, segmenter_run, tmp_path, method):
+@pytest.mark.parametrize("method", ["opa", "opa-oracle", "nofactor", "nofactor-gt"])
+def test_every_method_trains_under_bf16(tiny_labels, segmenter_run, tmp_path, method):
     # configs/cpu.yaml trains under bf16 autocast: D's bf16 outputs meet float32 targets in both stages.
     cfg = _cfg("precision=bf16-mixed", f"method={method}", "staged.epochs=1", "staged.epoch_steps=2",
                "max_epochs=1", "log_images=0")
-    train(tiny_labels, tmp_path / "run", cfg, segmenter=segmenter_run, log=QUIET)
+    seg = segmenter_run if method.startswith("opa") else None
+    train(tiny_labels, tmp_path / "run", cfg, segmenter=seg, log=QUIET)
     info = read_json(tmp_path / "run" / "run.json")
     assert info["finished"] and info["stage"] == 2 and np.isfinite(info["metrics"]["val/mse"])
+    if not method.startswith("opa"):
+        return
+    # Under autocast the segmenter's outputs are bfloat16; the entities and D's boxes must stay float32
+    # (bfloat16 centres sit on a ~0.4 px grid at 112 px, coarser than a step's motion).
     model = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.ckpt")
-    assert all(p.dtype == torch.float32 for p in model.parameters())  # weights stay float32
+    ds = ClipDataset(tiny_labels, "train", cfg.val_clips, with_gt=True)
+    batch = collate_clips([ds[0]])
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        outs = model.rollout(batch["frames"][:, 0], 2, batch["gt"])
+    assert outs[0]["boxes_in"].dtype == torch.float32 and outs[1]["boxes"].dtype == torch.float32
+    assert outs[0]["M_dyn"].dtype == torch.float32
 
 
 def test_resume_without_a_checkpoint_is_a_fresh_run_with_its_segmenter(tiny_labels, segmenter_run, tmp_path):

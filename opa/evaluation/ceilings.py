@@ -6,8 +6,9 @@ object-centric predictor of OPA's kind (paste the input's object pixels at new b
 copy the background, Eq. 7; synthesise what was uncovered, Eq. 9) could remove on a data set:
 
 - ``gt-shift``: the input frame I^t with each visible object's pixels (its true mask at t) moved
-  by the true displacement of its centre to frame t+k. Perfect dynamics D for translation,
-  nothing synthesised: where an object left, I^t stays (Psi never paints).
+  by the true displacement of its centre to frame t+k, drawn only where the object truly is at
+  t+k (so what hides it then hides it here: the truth's depth order). Perfect dynamics D for
+  translation, nothing synthesised: where an object left, I^t stays (Psi never paints).
 - ``gt-shift-fill``: ``gt-shift``, and the pixels an object uncovered (under some object's true
   mask at t and no object's at t+k) taken from the true frame t+k: perfect D and a perfect Psi.
 
@@ -45,6 +46,7 @@ class GroundTruthShift:
     """
 
     needs_gt = True
+    needs_masks = True
     needs_future = True
 
     def __init__(self, fill: bool = False):
@@ -67,7 +69,7 @@ class GroundTruthShift:
                 if not bool(move.any()):
                     continue
                 shift = torch.where(move[:, None], centers[:, t, o] - centers[:, 0, o], torch.zeros_like(centers[:, 0, o]))
-                m = _translate(masks[:, 0, o, None], shift) * move.float()[:, None, None, None]
+                m = _translate(masks[:, 0, o, None], shift) * masks[:, t, o, None] * move.float()[:, None, None, None]
                 pred = (1 - m) * pred + m * _translate(image, shift)
             if self.fill:
                 was = (masks[:, 0] * present[:, 0, :, None, None]).amax(1, keepdim=True) > 0.5

@@ -246,8 +246,9 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
         draw["truth"].extend(np.stack([to_uint8(f) for f in clip]) for clip in frames[:need])
         for name, model in models.items():
             needs = getattr(model, "needs_gt", False)
-            if needs and (gt is None or (getattr(model, "oracle", False) and "masks" not in gt)):
-                raise ValueError(f"{name} needs ground truth ({'boxes and masks' if getattr(model, 'oracle', False) else 'boxes'}), "
+            wants_masks = getattr(model, "oracle", False) or getattr(model, "needs_masks", False)
+            if needs and (gt is None or (wants_masks and "masks" not in gt)):
+                raise ValueError(f"{name} needs ground truth ({'boxes and masks' if wants_masks else 'boxes'}), "
                                  f"and the {cfg.split} clips of {root} have none")
             # Ceilings (opa.evaluation.ceilings) read the true future; no model ever does.
             seen = {**gt, "future": truth} if getattr(model, "needs_future", False) and gt is not None else gt

@@ -150,11 +150,13 @@ class OPAModule(L.LightningModule):
     def validation_step(self, batch, batch_idx):
         frames = batch["frames"]
         steps = frames.shape[1] - 1
-        if "feats" in batch:
-            outs = self.model.cached_rollout(frames[:, 0], frame_objects(batch), steps)
-        else:
-            outs = self.model.rollout(frames[:, 0], steps, batch.get("gt"))
-        pred = torch.stack([o["I_hat"] for o in outs], 1)
+        # In float32 as `opa evaluate` runs, whatever the training precision: val/mse picks best.ckpt.
+        with torch.autocast(frames.device.type, enabled=False):
+            if "feats" in batch:
+                outs = self.model.cached_rollout(frames[:, 0], frame_objects(batch), steps)
+            else:
+                outs = self.model.rollout(frames[:, 0], steps, batch.get("gt"))
+        pred = torch.stack([o["I_hat"] for o in outs], 1).float()
         truth = frames[:, 1:]
         mse = mse_per_step(pred, truth)
         copy = mse_per_step(copy_last(frames[:, 0], steps), truth)

@@ -26,7 +26,10 @@ model:
   min_score: 0.9
   entities: 6
   association: nearest
-  loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 1.0, con_patch: 0.01, seg_frames: first}
+  # con_box 100 (8 x the authors' 12.5 in our units, configs/paper.yaml): at 1.0 D learned no motion at all
+  # (zeroing its box output changed nothing); at 100, 15 min on hard200 take MSE / copy-last 0.952 -> 0.904
+  # on hard200's test split and 0.931 -> 0.854 on the unseen look (README).
+  loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 100.0, con_patch: 0.01, seg_frames: first}
 clips: {size: 112, starts: random, stride: 2, context: 1, horizon: 3}
 val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
 optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99}

@@ -56,7 +56,7 @@ def _train_defaults() -> TrainConfig:
                           generator=GeneratorConfig(hourglass_features=32, hourglass_depth=2,
                                                     appearance="features+pixels", pixel_size=56,
                                                     refine_background=False),
-                          entities=6, loss=LossConfig(con_patch=0.01), copy_from="input",
+                          entities=6, loss=LossConfig(con_box=100.0, con_patch=0.01), copy_from="input",
                           min_score=0.9),
         clips=ClipConfig(size=112, starts="random", stride=2, context=1, horizon=3),
         val_clips=ClipConfig(size=112, starts="fixed", start=4, stride=2, context=1, horizon=3),

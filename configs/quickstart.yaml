@@ -1,5 +1,5 @@
 # opa quickstart's defaults (opa/quickstart.py holds them all; these are the ones most often changed).
-# About 25 minutes on a 2-core CPU: 80 simulated videos of 16 frames in the hard look (56 train / 8 val /
+# About 22-25 minutes on a 2-core CPU: 80 simulated videos of 16 frames in the hard look (56 train / 8 val /
 # 16 test), a ResNet-18-FPN segmenter from random init pre-trained 300 + 100 steps (two rounds, bf16), then OPA (7 min, staged),
 # OPA-oracle (4 min, staged), no-factor and no-factor-GT (2 min each) trained with the CPU settings of
 # configs/cpu.yaml (bf16 autocast), evaluated with copy-last and two ceilings by the paper's protocol (112 px, frames 4, 6, 8, 10) on the

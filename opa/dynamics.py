@@ -100,6 +100,9 @@ class Dynamics(nn.Module):
         nn.init.zeros_(self.to_box.weight)  # start from "nothing moves"
         nn.init.zeros_(self.to_box.bias)
         self.decoder = PatchDecoder(cfg.latent, ch, cfg.patch_size)
+        # An ablation, not a config: boxes held where they are (``opa evaluate --baselines static``
+        # asks whether D's motion is worth anything beyond what G does with the objects in place).
+        self.hold_boxes = False
 
     def forward(self, boxes: torch.Tensor, feats: torch.Tensor, masks: torch.Tensor,
                 valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -120,6 +123,8 @@ class Dynamics(nn.Module):
             inputs.append(others)
         h = self.mlp(torch.cat(inputs, -1))
         dbox = self.to_box(h)
+        if self.hold_boxes:
+            dbox = torch.zeros_like(dbox)
         if self.cfg.resize:
             wh = boxes[..., 2:] * torch.exp(dbox[..., 2:].clamp(-2, 2))
         else:

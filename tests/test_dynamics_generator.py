@@ -56,6 +56,19 @@ def test_dynamics_moves_only_centres_unless_resize_and_keeps_padding():
         assert nm.min() >= 0 and nm.max() <= 1
 
 
+def test_held_boxes_stay_put_while_the_patch_still_changes():
+    # `opa evaluate --baselines static`: the same D with its motion switched off.
+    boxes, feats, masks = _state()
+    dyn = Dynamics(DynamicsConfig(feature_channels=8))
+    for p in dyn.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    moving = dyn(boxes, feats, masks)
+    dyn.hold_boxes = True
+    held = dyn(boxes, feats, masks)
+    assert not torch.allclose(moving[0], boxes) and torch.equal(held[0], boxes)
+    assert torch.equal(held[1], moving[1]) and torch.equal(held[2], moving[2])
+
+
 def _generate(n_valid=2, refine=True):
     g = Generator(GeneratorConfig(feature_channels=8, refine=refine))
     boxes, feats, masks = _state(b=1, c=8)

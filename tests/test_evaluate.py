@@ -206,7 +206,7 @@ def test_evaluate_run_one_table_for_all_models(runs, tiny_labels, tmp_path):
     assert any(f.startswith("objects_opa") for _, f in figures)
 
 
-def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs, tiny_labels, tmp_path):
+def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs, tiny_labels, tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="unknown baseline"):
         evaluate_run(tiny_labels, runs / "opa", ["cvp"], tmp_path, _eval_cfg(), log=QUIET)
     # The ceilings need no checkpoint either; on falling blocks moving the objects beats copying them.
@@ -214,6 +214,18 @@ def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs
                        _eval_cfg(), log=QUIET)["report"]["models"]
     assert rep["gt-shift-fill"]["mse"]["mean"] < rep["gt-shift"]["mse"]["mean"] < rep["copy-last"]["mse"]["mean"]
     assert "| gt-shift | MSE / copy-last |" in (tmp_path / "c" / "metrics.md").read_text()
+    # static: the evaluated model again, its D's boxes held, scored beside it on the same objects.
+    import opa.evaluation.run as run_mod
+
+    loaded = []
+    real_load = run_mod.load_checkpoint
+    monkeypatch.setattr(run_mod, "load_checkpoint", lambda p: loaded.append(real_load(p)) or loaded[-1])
+    rep = evaluate_run(tiny_labels, runs / "opa", ["static"], tmp_path / "s", _eval_cfg(), log=QUIET)["report"]
+    assert [m.dynamics.hold_boxes for m in loaded] == [False, True]
+    opa, static = rep["models"]["opa"], rep["models"]["static"]
+    assert static["objects"]["matched"] == opa["objects"]["matched"]
+    with pytest.raises(ValueError, match="no dynamics D"):
+        evaluate_run(tiny_labels, runs / "nofactor", ["static"], tmp_path / "n", _eval_cfg(), log=QUIET)
     with pytest.raises(FileNotFoundError, match="nope: no such checkpoint"):
         evaluate_run(tiny_labels, runs / "nofactor", ["nofactor-gt", "mine=" + str(tmp_path / "nope")],
                      tmp_path, _eval_cfg(), log=QUIET)

@@ -2,7 +2,8 @@
 
 A model is named by a checkpoint file, an exported model (``opa export``) or a run folder
 (``opa train --out``; its ``checkpoints/best.ckpt``, else ``last.ckpt``). Baselines are ``copy-last`` (no
-training), the ceilings ``gt-shift`` and ``gt-shift-fill`` (``opa.evaluation.ceilings``: they read the true
+training), ``static`` (the evaluated model with its D's boxes held: what D's motion is worth), the
+ceilings ``gt-shift`` and ``gt-shift-fill`` (``opa.evaluation.ceilings``: they read the true
 future, to bound what moving object pixels can buy), ``NAME=PATH``, or a bare ``NAME`` found as a run folder beside the
 evaluated run (``runs/opa`` and ``runs/nofactor``, as ``opa quickstart`` lays them out).
 """
@@ -35,6 +36,9 @@ def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tu
         if (name == "copy-last" or name in CEILINGS) and not where:
             out[name] = (name, None)
             continue
+        if name == "static" and not where:
+            out[name] = ("static", main)  # the evaluated model itself, its D's boxes held
+            continue
         if where:
             out[name] = ("", checkpoint_of(where))
         elif name in METHODS:
@@ -44,8 +48,8 @@ def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tu
                                         f"`opa train DATA --model {name} --out {sibling}` or pass {name}=PATH")
             out[name] = ("", checkpoint_of(sibling))
         else:
-            raise ValueError(f"unknown baseline {name!r}: use copy-last, {', '.join(CEILINGS)}, NAME=CHECKPOINT, "
-                             f"or one of {METHODS}")
+            raise ValueError(f"unknown baseline {name!r}: use copy-last, static, {', '.join(CEILINGS)}, "
+                             f"NAME=CHECKPOINT, or one of {METHODS}")
     return {"__main__": ("", main), **out}
 
 
@@ -67,6 +71,11 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
             models[name], sources[name] = CEILINGS[method](), None
             continue
         model = load_checkpoint(ckpt)
+        if method == "static":
+            if not hasattr(getattr(model, "dynamics", None), "hold_boxes"):
+                raise ValueError(f"baseline static: {ckpt} is a {model.method} model, which has no dynamics D "
+                                 f"of object boxes to hold")
+            model.dynamics.hold_boxes = True
         key = model.method if name == "__main__" else name
         n = 2
         while key in models:  # two runs of one method: number them, the paths are in "checkpoints"

@@ -8,6 +8,8 @@ maps it to the next latent; decoders give the next box and a residual update
 of the patch. Entities are independent (as the authors'), except for the
 optional ``interaction: mean`` which also feeds each entity the mean latent of
 the others — a cheap way to let a falling block know about its neighbours.
+With ``velocity`` the state also carries each entity's last centre motion
+(x^t - x^{t-1}, zero at the input frame), a second-order D.
 
 Boxes are ``(cx, cy, w, h)`` normalised by the image size, so one model
 serves any resolution.
@@ -32,6 +34,10 @@ class DynamicsConfig:
     layers: int = option(4, "hidden layers of the fully connected network (the paper: 4)")
     resize: bool = option(False, "let box width/height change (the authors kept them fixed)")
     interaction: Literal["none", "mean"] = option("none", "none: entities independent; mean: add the others' mean latent")
+    velocity: bool = option(
+        False, "feed D each entity's last predicted centre motion (zero at the first step), so that it can "
+        "accelerate: a block falling from rest moves 1 : 3 : 5 over three steps, and a D that sees only the box "
+        "and patch tends to one speed, too fast at the first step and too slow at the last")
 
 
 def xyxy_to_cxcywh(boxes: torch.Tensor, size: int | float) -> torch.Tensor:
@@ -90,7 +96,7 @@ class Dynamics(nn.Module):
         self.cfg = cfg
         ch = cfg.feature_channels + 1  # features and mask
         self.encoder = PatchEncoder(ch, cfg.latent)
-        inp = cfg.latent + 4 + (cfg.latent if cfg.interaction == "mean" else 0)
+        inp = cfg.latent + 4 + (cfg.latent if cfg.interaction == "mean" else 0) + (2 if cfg.velocity else 0)
         layers: list[nn.Module] = [nn.Linear(inp, cfg.hidden), nn.ReLU()]
         for _ in range(cfg.layers):
             layers += [nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU()]
@@ -105,11 +111,13 @@ class Dynamics(nn.Module):
         self.hold_boxes = False
 
     def forward(self, boxes: torch.Tensor, feats: torch.Tensor, masks: torch.Tensor,
-                valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                valid: torch.Tensor | None = None, velocity: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One step.
 
         boxes (B, N, 4) normalised cxcywh; feats (B, N, C, P, P); masks (B, N, P, P) probabilities;
-        valid (B, N) bool. Returns next boxes, features and masks (mask in [0, 1]).
+        valid (B, N) bool; velocity (B, N, 2) the centres' last motion (read only with
+        ``cfg.velocity``; None: at rest). Returns next boxes, features and masks (mask in [0, 1]).
         """
         b, n = boxes.shape[:2]
         p = self.cfg.patch_size
@@ -121,6 +129,10 @@ class Dynamics(nn.Module):
             total = (z * w[..., None]).sum(1, keepdim=True)
             others = (total - z * w[..., None]) / (w.sum(1, keepdim=True)[..., None] - w[..., None]).clamp(min=1)
             inputs.append(others)
+        if self.cfg.velocity:
+            v = boxes.new_zeros(b, n, 2) if velocity is None else velocity.to(boxes.dtype)
+            # x10: a step's motion is ~0.01-0.05 of the image, the other inputs are ~0.1-1.
+            inputs.append(10 * v)
         h = self.mlp(torch.cat(inputs, -1))
         dbox = self.to_box(h)
         if self.hold_boxes:

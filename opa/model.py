@@ -69,6 +69,7 @@ class Entities:
     masks: torch.Tensor  # (B, N, P, P) probabilities
     valid: torch.Tensor  # (B, N) bool
     scores: torch.Tensor  # (B, N)
+    velocity: torch.Tensor | None = None  # (B, N, 2) centres' last motion; None at the input frame (at rest)
 
 
 @dataclass
@@ -221,9 +222,9 @@ class OPA(nn.Module):
         object pixels from); by default ``state`` itself, the paper's I^t and x_seg^t.
         """
         source = state if source is None else source
-        boxes, feats, masks = self.dynamics(state.boxes, state.feats, state.masks, state.valid)
+        boxes, feats, masks = self.dynamics(state.boxes, state.feats, state.masks, state.valid, state.velocity)
         out = self.generator(image, source.boxes, source.masks, boxes, feats, masks, state.valid)
-        nxt = Entities(boxes, feats, masks, state.valid, state.scores)
+        nxt = Entities(boxes, feats, masks, state.valid, state.scores, velocity=boxes[..., :2] - state.boxes[..., :2])
         out.update({"boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
                     "feats": feats, "valid": state.valid, "scores": state.scores})
         return nxt, out

@@ -69,6 +69,48 @@ def test_held_boxes_stay_put_while_the_patch_still_changes():
     assert torch.equal(held[1], moving[1]) and torch.equal(held[2], moving[2])
 
 
+def test_a_second_order_d_moves_by_what_it_last_moved_and_a_first_order_one_ignores_it():
+    boxes, feats, masks = _state()
+    still = torch.zeros(2, 3, 2)
+    falling = torch.tensor([0.0, 0.03]).expand(2, 3, 2)
+    for velocity in (True, False):
+        torch.manual_seed(1)
+        dyn = Dynamics(DynamicsConfig(feature_channels=8, velocity=velocity))
+        for p in dyn.parameters():
+            torch.nn.init.normal_(p, std=0.1)
+        at_rest = dyn(boxes, feats, masks, velocity=still)[0]
+        assert torch.equal(dyn(boxes, feats, masks)[0], at_rest)  # no velocity given: at rest
+        moving = dyn(boxes, feats, masks, velocity=falling)[0]
+        assert torch.allclose(moving, at_rest) != velocity
+
+
+def test_the_rollout_hands_d_each_step_s_motion():
+    from opa.model import OPA, Entities, ModelConfig
+    from opa.segmenter import SegmenterConfig
+
+    cfg = ModelConfig(segmenter=SegmenterConfig(backbone="resnet18", init="none", image_size=32),
+                      dynamics=DynamicsConfig(feature_channels=256, velocity=True), entities=3)
+    model = OPA(cfg).eval()
+    for p in model.dynamics.to_box.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    boxes, feats, masks = _state(b=1, c=256)
+    state = Entities(boxes, feats, masks, torch.ones(1, 3, dtype=torch.bool), torch.ones(1, 3))
+    seen = []
+    real_forward = model.dynamics.forward
+
+    def spy(b, f, m, valid=None, velocity=None):
+        seen.append(velocity)
+        return real_forward(b, f, m, valid, velocity)
+
+    model.dynamics.forward = spy
+    with torch.no_grad():
+        outs = model._roll(torch.rand(1, 3, 32, 32), state, 3)
+    assert seen[0] is None
+    for k in (1, 2):
+        assert torch.allclose(seen[k], outs[k - 1]["boxes"][..., :2] - outs[k - 1]["boxes_in"][..., :2])
+    assert seen[1].abs().sum() > 0
+
+
 def _generate(n_valid=2, refine=True):
     g = Generator(GeneratorConfig(feature_channels=8, refine=refine))
     boxes, feats, masks = _state(b=1, c=8)

@@ -178,11 +178,12 @@ def test_staged_run_switches_to_joint_and_resumes_across_the_switch(tiny_labels,
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
-@pytest.mark.parametrize("method", ["opa", "opa-oracle", "nofactor", "nofactor-gt"])
-def test_every_method_trains_under_bf16(tiny_labels, segmenter_run, tmp_path, method):
+@pytest.mark.parametrize("method,extra", [("opa", ()), ("opa-oracle", ()), ("nofactor", ()), ("nofactor-gt", ()),
+                                          ("opa", ("model.dynamics.velocity=true",))])
+def test_every_method_trains_under_bf16(tiny_labels, segmenter_run, tmp_path, method, extra):
     # configs/cpu.yaml trains under bf16 autocast: D's bf16 outputs meet float32 targets in both stages.
     cfg = _cfg("precision=bf16-mixed", f"method={method}", "staged.epochs=1", "staged.epoch_steps=2",
-               "max_epochs=1", "log_images=0")
+               "max_epochs=1", "log_images=0", *extra)
     seg = segmenter_run if method.startswith("opa") else None
     train(tiny_labels, tmp_path / "run", cfg, segmenter=seg, log=QUIET)
     info = read_json(tmp_path / "run" / "run.json")
@@ -198,6 +199,7 @@ def test_every_method_trains_under_bf16(tiny_labels, segmenter_run, tmp_path, me
         outs = model.rollout(batch["frames"][:, 0], 2, batch["gt"])
     assert outs[0]["boxes_in"].dtype == torch.float32 and outs[1]["boxes"].dtype == torch.float32
     assert outs[0]["M_dyn"].dtype == torch.float32
+    assert model.cfg.dynamics.velocity == bool(extra)  # the checkpoint rebuilds the D it trained
 
 
 def test_resume_without_a_checkpoint_is_a_fresh_run_with_its_segmenter(tiny_labels, segmenter_run, tmp_path):

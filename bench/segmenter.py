@@ -58,9 +58,9 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
     from opa import config as config_lib
     from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco
     from opa.evaluation import segmentation
-    from opa.training.pretrain_seg import PretrainSegConfig, SegmenterModule, _detect_fn, label_file
+    from opa.training.pretrain_seg import PretrainSegConfig, SegmenterModule, _detect_fn, label_file, with_machine_precision
 
-    cfg = config_lib.load(PretrainSegConfig, config, config_lib.parse_overrides(overrides))
+    cfg = with_machine_precision(config_lib.load(PretrainSegConfig, config, config_lib.parse_overrides(overrides)))
     torch.manual_seed(cfg.seed)
     size = cfg.segmenter.image_size
     t0 = time.perf_counter()

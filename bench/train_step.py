@@ -19,7 +19,7 @@ import torch
 from opa import config as config_lib
 from opa.model import OPA
 from opa.training.cache import find_objects
-from opa.training.train import TrainConfig
+from opa.training.train import TrainConfig, with_machine_precision
 
 
 def _timed(store: dict[str, float], name: str, fn):
@@ -40,7 +40,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=None, help="clips per step (default: the config's, for both)")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
-    cfg = config_lib.load(TrainConfig, args.config, args.overrides)
+    cfg = with_machine_precision(config_lib.load(TrainConfig, args.config, args.overrides))
     size = cfg.model.segmenter.image_size
     batch = args.batch or cfg.batch_size
     batch1 = args.batch or cfg.staged.batch_size or cfg.batch_size

@@ -3,11 +3,13 @@
 # Staged: the segmenter's outputs on every 2nd frame are cached, D and G take thousands of
 # cheap steps on them (70% of the wall time, the caching included), then joint training.
 schedule: staged
-# bfloat16 autocast for every step (this CPU has AMX): stage-1 and joint steps both about 2 x faster
-# (bench/train_step.py: 1.14 -> 0.58 s and 5.08 -> 2.51 s); weights and evaluation stay float32.
-precision: bf16-mixed
-# The cache's segmenter passes run under bf16 autocast (about 2.5 x faster here: bench/segmenter.py).
-staged: {share: 0.7, epoch_steps: 50, cache: {bf16: true}}
+# auto: bfloat16 autocast where the CPU has bfloat16 units (AMX, AVX512-BF16), float32 where it has not.
+# With AMX stage-1 and joint steps are both about 2 x faster (bench/train_step.py: 1.14 -> 0.58 s and
+# 5.08 -> 2.51 s); on an AVX-512 Xeon without them bf16 is 2.4 x slower (joint 10.0 -> 24 s).
+# Weights and evaluation stay float32; the run's config.yaml records what auto became.
+precision: auto
+# The cache's segmenter passes likewise (bf16 about 2.5 x faster with AMX: bench/segmenter.py).
+staged: {share: 0.7, epoch_steps: 50, cache: {bf16: auto}}
 model:
   # roi_sampling 1: as configs/pretrain-seg-cpu.yaml trains it (one RoIAlign sample per bin).
   segmenter: {backbone: resnet18, init: none, image_size: 112, roi_sampling: 1}
@@ -36,7 +38,7 @@ optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.
 # Without --segmenter, the segmenter is pre-trained first with configs/pretrain-seg-cpu.yaml's settings.
 pretrain:
   segmenter: {backbone: resnet18, init: none, image_size: 112, roi_sampling: 1}
-  precision: bf16-mixed
+  precision: auto
   steps: 600
   batch_size: 4
   optimizer: adam

@@ -1,14 +1,15 @@
 # Segmenter pre-training for a 2-core CPU: about 22 minutes, self-training included (600 steps: mask AP50
 # on 100 test frames was 0.19, 0.43, 0.63, 0.66, 0.66 at 150, 300, 450, 600, 750 steps; README).
 # No pretrained weights are on such a machine, so the Mask R-CNN starts from random init.
-# bf16 autocast and one RoIAlign sample per bin make a step 2.3x faster here (1.63 -> 0.72 s)
-# (bench/segmenter.py --data DATA; RoIAlign's backward was the largest part of a step).
+# bf16 autocast and one RoIAlign sample per bin make a step 2.3x faster on a CPU with AMX (1.63 -> 0.72 s)
+# (bench/segmenter.py --data DATA; RoIAlign's backward was the largest part of a step). precision auto:
+# bf16 only where the CPU has bfloat16 units (AMX, AVX512-BF16); without them it is slower than float32.
 segmenter:
   backbone: resnet18
   init: none
   image_size: 112
   roi_sampling: 1
-precision: bf16-mixed
+precision: auto
 steps: 600
 batch_size: 4
 optimizer: adam

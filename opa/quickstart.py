@@ -61,8 +61,8 @@ def _train_defaults() -> TrainConfig:
         clips=ClipConfig(size=112, starts="random", stride=2, context=1, horizon=3),
         val_clips=ClipConfig(size=112, starts="fixed", start=4, stride=2, context=1, horizon=3),
         optim=OptimConfig(lr_dynamics=1e-3, lr_generator=1e-3, lr_segmenter=1e-4, decay=0.99),
-        schedule="staged", staged=StagedConfig(share=0.7, epoch_steps=50, cache=CacheConfig(bf16=True)),
-        max_epochs=200, batch_size=4, log_images=4, accelerator="cpu", precision="bf16-mixed")
+        schedule="staged", staged=StagedConfig(share=0.7, epoch_steps=50, cache=CacheConfig(bf16="auto")),
+        max_epochs=200, batch_size=4, log_images=4, accelerator="cpu", precision="auto")
 
 
 @dataclass
@@ -74,7 +74,7 @@ class QuickstartConfig:
     pseudo_label: PseudoLabelConfig = field(default_factory=PseudoLabelConfig)
     pretrain: PretrainSegConfig = field(default_factory=lambda: PretrainSegConfig(
         segmenter=_SEG, steps=300, batch_size=4, lr=3e-4, warmup_steps=30, val_every=100, viz=4,
-        accelerator="cpu", precision="bf16-mixed", rounds=2,
+        accelerator="cpu", precision="auto", rounds=2,
         self_train=SelfTrainConfig(score=0.8, overlap=0.3, every=2, steps=100)))
     train: TrainConfig = field(default_factory=_train_defaults)
     evaluate: EvalConfig = field(default_factory=EvalConfig)

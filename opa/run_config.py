@@ -7,13 +7,14 @@ Lightning's training code. ``opa.training.train`` and ``opa.training.pretrain_se
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import dataclass, field, replace
+from typing import Callable, Literal, TypeVar
 
 from opa.config import option
 from opa.data.clips import ClipConfig
 from opa.model import OPA, ModelConfig
 from opa.nofactor import NoFactor, NoFactorConfig
+from opa.precision import bf16_native, resolve_precision
 from opa.segmenter import SegmenterConfig
 from opa.training.cache import CacheConfig
 
@@ -30,7 +31,35 @@ class RunConfig:
     num_workers: int = option(0, "data-loading processes")
     accelerator: str = option("auto", "cpu, gpu or auto")
     devices: int = option(1, "devices (DDP when more than 1)")
-    precision: str = option("32-true", "Lightning precision, e.g. 16-mixed or bf16-mixed on a GPU")
+    precision: str = option(
+        "32-true", "Lightning precision, e.g. 16-mixed or bf16-mixed; auto: bf16-mixed where this machine has "
+        "bfloat16 units (a GPU that has them, a CPU with AMX or AVX512-BF16), else 32-true")
+
+
+R = TypeVar("R", bound=RunConfig)
+
+
+def with_machine_precision(cfg: R, log: Callable[[str], None] = print) -> R:
+    """``cfg`` with its ``auto`` precisions made concrete for this machine, saying so in one line.
+
+    The runs save the result as their config.yaml, so it records what ran. A TrainConfig's
+    stage-1 cache (``staged.cache.bf16: auto``) and segmenter pre-training follow the same rule.
+    """
+    native = bf16_native(cfg.accelerator)
+    out, resolved = cfg, False
+    if cfg.precision == "auto":
+        out, resolved = replace(out, precision=resolve_precision("auto", cfg.accelerator)), True
+    staged = getattr(cfg, "staged", None)
+    if staged is not None and staged.cache.bf16 == "auto":
+        out, resolved = replace(out, staged=replace(staged, cache=replace(staged.cache, bf16=native))), True
+    pretrain = getattr(cfg, "pretrain", None)
+    if pretrain is not None and pretrain.precision == "auto":
+        pretrain = replace(pretrain, precision=resolve_precision("auto", pretrain.accelerator))
+        out, resolved = replace(out, pretrain=pretrain), True
+    if resolved:
+        log(f"precision auto -> {'bf16-mixed' if native else '32-true'}: this machine has {'' if native else 'no '}"
+            "bfloat16 units (GPU, or CPU AMX / AVX512-BF16)")
+    return out
 
 
 @dataclass

@@ -49,3 +49,27 @@ def test_shipped_simulate_configs_load(path):
 
 def test_default_config_file_matches_code_defaults():
     assert config_lib.load(SimConfig, CONFIGS / "simulate.yaml") == SimConfig()
+
+
+@pytest.mark.parametrize("amx", [False, True])
+def test_auto_precision_is_bf16_only_where_the_cpu_has_bfloat16_units(monkeypatch, amx):
+    # On a CPU without AMX / AVX512-BF16 PyTorch emulates bfloat16 and a bf16 step is 2.4 x slower.
+    import torch
+
+    from opa.run_config import TrainConfig, with_machine_precision
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    cfg = config_lib.load(TrainConfig, Path(__file__).parents[1] / "configs" / "cpu.yaml")
+    assert (cfg.precision, cfg.staged.cache.bf16, cfg.pretrain.precision) == ("auto", "auto", "auto")
+    said: list[str] = []
+    out = with_machine_precision(cfg, said.append)
+    want = "bf16-mixed" if amx else "32-true"
+    assert (out.precision, out.staged.cache.bf16, out.pretrain.precision) == (want, amx, want)
+    assert len(said) == 1 and want in said[0]
+    # What a run saves loads back as it ran; a stated precision is left alone, and nothing is said.
+    assert config_lib.load(TrainConfig, None, [f"precision={want}"]).precision == want
+    said.clear()
+    fixed = config_lib.load(TrainConfig, None, ["precision=32-true", "staged.cache.bf16=true"])
+    assert with_machine_precision(fixed, said.append) == fixed and not said

@@ -28,9 +28,9 @@ import hashlib
 import json
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 import numpy as np
 import torch
@@ -44,6 +44,7 @@ from opa.data.clips import ClipConfig, clip_indices, draw_start, gt_at_frames, r
 from opa.dynamics import cxcywh_to_xyxy
 from opa.io import atomic_write_json, read_json
 from opa.model import OPA, FrameObjects, patch_mask
+from opa.precision import bf16_native
 
 _ARRAYS = ("frames", "boxes", "scores", "count", "masks", "feats")
 
@@ -54,8 +55,10 @@ class CacheConfig:
                                      "of k); unset: the largest k the training and validation clips allow")
     batch_size: int = option(16, "frames per segmenter pass while caching")
     splits: tuple[str, ...] = option(("train", "val"), "splits cached (stage 1 trains on the first, validates on the second)")
-    bf16: bool = option(False, "run the segmenter under bfloat16 autocast while caching: about 2.5 x faster on a "
-                               "CPU with bf16 units (bench/segmenter.py); the cached arrays stay float32/float16")
+    bf16: bool | Literal["auto"] = option(
+        False, "run the segmenter under bfloat16 autocast while caching: about 2.5 x faster on a CPU with bf16 "
+        "units (bench/segmenter.py), slower on one without; auto: where the machine has them. The cached arrays "
+        "stay float32/float16")
 
 
 def cache_key(model: OPA, manifest: Path, cfg: CacheConfig) -> str:
@@ -111,6 +114,8 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
     root = Path(root)
     if not cfg.every or cfg.every < 1:
         raise ValueError(f"cache.every must be a positive frame step, got {cfg.every}")
+    if cfg.bf16 == "auto":
+        cfg = replace(cfg, bf16=bf16_native())
     st = store.Store(root)
     key = cache_key(model, root / "manifest.json", cfg)
     top = Path(run) / "cache"

@@ -31,7 +31,7 @@ from opa.data.store import Store
 from opa.evaluation.segmentation import binary_masks, evaluate_detector, format_ap, mean_ap
 from opa.checkpoint import read_torch_file
 from opa.io import atomic_torch_save, atomic_write_bytes, atomic_write_json, read_image, read_json, write_image
-from opa.run_config import PretrainSegConfig  # noqa: F401 (defined below the loops; re-exported)
+from opa.run_config import PretrainSegConfig, with_machine_precision  # noqa: F401 (PretrainSegConfig re-exported)
 from opa.segmenter import Segmenter, build_segmenter
 from opa.training.checkpoint_io import AtomicCheckpointIO
 from opa.viz import grid, overlay, write_index
@@ -298,6 +298,7 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
 
     root, out = Path(root), Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    cfg = with_machine_precision(cfg, log)
     config_lib.save(cfg, out / "config.yaml")
     base = label_file(root, "train")
     if cfg.rounds == 1:

@@ -26,7 +26,7 @@ from opa.io import atomic_write_json, read_json, write_image
 from opa.model import OPA
 # The configs live below the training loop (opa.run_config); re-exported here for existing callers.
 from opa.run_config import (METHODS, OptimConfig, PretrainSegConfig, StagedConfig, TrainConfig,  # noqa: F401
-                            build_model, uses_ground_truth, uses_segmenter)
+                            build_model, uses_ground_truth, uses_segmenter, with_machine_precision)
 from opa.training.cache import CachedClips, build_cache, frame_objects
 from opa.training.checkpoint_io import AtomicCheckpointIO
 from opa.training.pretrain_seg import label_file, pretrain_segmenter, warn_without_masks
@@ -245,6 +245,7 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     resuming = resume and last.is_file()
     if resume and not resuming:
         log(f"{out}: no checkpoint yet, starting from the beginning")
+    cfg = with_machine_precision(cfg, log)
     config_lib.save(cfg, out / "config.yaml")
     labels: Path | None = label_file(root, "train")
     if not uses_segmenter(cfg):

@@ -6,7 +6,9 @@
 # test split and on 16 videos of the unseen look (textures, lights and camera the hard look never draws).
 simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
 unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
-pretrain: {steps: 300, batch_size: 4, warmup_steps: 30, val_every: 100, viz: 4, precision: auto, rounds: 2}
+# The segmenter's 300 + 100 steps take 4.8 min with bf16 on a CPU with AMX and ~21 min in float32 on one without
+# bfloat16 units: max_minutes bounds them (both rounds), so such a machine trains fewer steps, not for longer.
+pretrain: {steps: 300, max_minutes: 6.0, batch_size: 4, warmup_steps: 30, val_every: 100, viz: 4, precision: auto, rounds: 2}
 opa_minutes: 7.0
 oracle_minutes: 4.0
 nofactor_minutes: 2.0

@@ -73,7 +73,7 @@ class QuickstartConfig:
                                                                 splits="0,0,1", look="unseen"))
     pseudo_label: PseudoLabelConfig = field(default_factory=PseudoLabelConfig)
     pretrain: PretrainSegConfig = field(default_factory=lambda: PretrainSegConfig(
-        segmenter=_SEG, steps=300, batch_size=4, lr=3e-4, warmup_steps=30, val_every=100, viz=4,
+        segmenter=_SEG, steps=300, max_minutes=6.0, batch_size=4, lr=3e-4, warmup_steps=30, val_every=100, viz=4,
         accelerator="cpu", precision="auto", rounds=2,
         self_train=SelfTrainConfig(score=0.8, overlap=0.3, every=2, steps=100)))
     train: TrainConfig = field(default_factory=_train_defaults)
@@ -146,7 +146,8 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
         log(format_quality(quality))
 
     seg_out = runs / "pretrain-seg"
-    _stage(log, 3, n_stages, f"pre-train the segmenter ({cfg.pretrain.steps} steps) -> {seg_out}", t0)
+    budget = f", at most {cfg.pretrain.max_minutes:g} min" if cfg.pretrain.max_minutes else ""
+    _stage(log, 3, n_stages, f"pre-train the segmenter ({cfg.pretrain.steps} steps{budget}) -> {seg_out}", t0)
     if (seg_out / "segmenter.pt").is_file():
         log(f"{seg_out / 'segmenter.pt'}: done already")
     else:

@@ -89,6 +89,10 @@ class PretrainSegConfig(RunConfig):
                             "last round's confident detections that no motion mask covers (self_train.*)")
     self_train: SelfTrainConfig = field(default_factory=SelfTrainConfig)
     steps: int = option(1500, "optimisation steps (the authors: 3000 at batch 2)")
+    max_minutes: float | None = option(
+        None, "wall-time budget of the training steps, all rounds together (shared in proportion to each round's "
+        "steps; AP scoring and self-labelling not counted): a round stops at its steps or its share, whichever "
+        "comes first, so a slower machine trains fewer steps instead of overrunning. Unset: steps only")
     batch_size: int = option(4, "images per step")
     optimizer: Literal["sgd", "adam"] = option("adam", "adam (AdamW), or sgd with momentum 0.9 (Detectron2's)")
     lr: float = option(3e-4, "peak learning rate (the authors: SGD 2.5e-4 from COCO weights)")
@@ -111,6 +115,8 @@ class PretrainSegConfig(RunConfig):
                              f"{self.curve_frames}")
         if self.rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
+        if self.max_minutes is not None and self.max_minutes <= 0:
+            raise ValueError(f"max_minutes must be positive (or unset), got {self.max_minutes}")
 
 
 @dataclass

@@ -98,3 +98,19 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
     messages = []  # finished rounds are not trained again
     pretrain_segmenter(tiny_labels, out, cfg, log=messages.append)
     assert sum("already trained" in m for m in messages) == 2 and not any("resuming" in m for m in messages)
+
+
+def test_a_time_budget_ends_each_round_at_its_share_instead_of_its_steps(tiny_labels, tmp_path):
+    # The quickstart bounds pre-training in minutes: a machine without bfloat16 units is ~3 x slower a step.
+    from opa.run_config import SelfTrainConfig
+
+    out = tmp_path / "seg"
+    messages = []
+    cfg = _cfg(rounds=2, viz=0, steps=10_000, max_minutes=0.02,
+               self_train=SelfTrainConfig(score=0.01, overlap=1.0, every=2, steps=5_000))
+    pretrain_segmenter(tiny_labels, out, cfg, log=messages.append)
+    ev = json.loads((out / "eval.json").read_text())
+    taken = [e["steps"] for e in ev["rounds"]]
+    assert all(1 <= s < 1000 for s in taken), taken
+    assert sum("min were spent at step" in m for m in messages) == 2
+    assert (out / "segmenter.pt").read_bytes() == (out / "round2" / "segmenter.pt").read_bytes()

@@ -231,7 +231,8 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
         callbacks.append(APCurve(out / "ap_curve.json", root, gt, cfg.curve_every, cfg.curve_frames, size,
                                  cfg.precision))
     trainer = L.Trainer(
-        max_steps=cfg.steps, accelerator=cfg.accelerator, devices=cfg.devices, precision=cfg.precision,
+        max_steps=cfg.steps, max_time={"seconds": cfg.max_minutes * 60} if cfg.max_minutes else None,
+        accelerator=cfg.accelerator, devices=cfg.devices, precision=cfg.precision,
         callbacks=callbacks, logger=L.pytorch.loggers.CSVLogger(out, name="logs"),  # a new version per session
         val_check_interval=min(cfg.val_every, len(train_loader)) if val_loader is not None else None,
         check_val_every_n_epoch=None if val_loader is not None else 1,
@@ -242,6 +243,9 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     if resuming:
         log(f"{last}: resuming from step {torch.load(last, map_location='cpu', weights_only=False)['global_step']}")
     trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resuming else None)
+    report["steps"] = trainer.global_step
+    if trainer.global_step < cfg.steps:
+        log(f"{out}: its {cfg.max_minutes:.1f} min were spent at step {trainer.global_step} of {cfg.steps}")
 
     seg = module.segmenter
     atomic_torch_save({"config": config_lib.to_dict(cfg.segmenter), "state_dict": seg.state_dict()},
@@ -304,16 +308,18 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
     if cfg.rounds == 1:
         t0 = time.perf_counter()
         report = _train_round(root, out, cfg, base, None, log)
-        report["rounds"] = [_round_entry(1, report, base, cfg.steps, time.perf_counter() - t0, None)]
+        report["rounds"] = [_round_entry(1, report, base, report["steps"], time.perf_counter() - t0, None)]
         if (out / "eval.json").is_file():
             atomic_write_json(out / "eval.json", {**read_json(out / "eval.json"), "rounds": report["rounds"]})
         return report
 
     rounds: list[dict[str, Any]] = []
     labels, init, info, report = base, None, None, {}
+    round_steps = [cfg.steps] + [cfg.self_train.steps or cfg.steps] * (cfg.rounds - 1)
     for r in range(1, cfg.rounds + 1):
         rdir = out / f"round{r}"
-        steps = cfg.steps if r == 1 else (cfg.self_train.steps or cfg.steps)
+        steps = round_steps[r - 1]
+        minutes = cfg.max_minutes * steps / sum(round_steps) if cfg.max_minutes else None
         done = rdir / "round.json"
         if done.is_file():
             entry = read_json(done)
@@ -324,8 +330,8 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
                 rdir.mkdir(parents=True, exist_ok=True)  # the last round's result: not scored twice
                 atomic_write_json(rdir / "eval_before.json", rounds[-1]["after"])
             t0 = time.perf_counter()
-            report = _train_round(root, rdir, replace(cfg, steps=steps), labels, init, log)
-            entry = _round_entry(r, report, labels, steps, time.perf_counter() - t0, info)
+            report = _train_round(root, rdir, replace(cfg, steps=steps, max_minutes=minutes), labels, init, log)
+            entry = _round_entry(r, report, labels, report["steps"], time.perf_counter() - t0, info)
             atomic_write_json(done, entry)
         rounds.append(entry)
         init = rdir / "segmenter.pt"

@@ -73,14 +73,14 @@ class QuickstartConfig:
                                                                 splits="0,0,1", look="unseen"))
     pseudo_label: PseudoLabelConfig = field(default_factory=PseudoLabelConfig)
     pretrain: PretrainSegConfig = field(default_factory=lambda: PretrainSegConfig(
-        segmenter=_SEG, steps=300, max_minutes=6.0, batch_size=4, lr=3e-4, warmup_steps=30, val_every=100, viz=4,
+        segmenter=_SEG, steps=300, max_minutes=7.5, batch_size=4, lr=3e-4, warmup_steps=30, val_every=100, viz=4,
         accelerator="cpu", precision="auto", rounds=2,
-        self_train=SelfTrainConfig(score=0.8, overlap=0.3, every=2, steps=100)))
+        self_train=SelfTrainConfig(score=0.8, overlap=0.3, every=4, steps=100)))
     train: TrainConfig = field(default_factory=_train_defaults)
     evaluate: EvalConfig = field(default_factory=EvalConfig)
     opa_minutes: float = option(7.0, "wall-time budget of OPA's joint training")
-    oracle_minutes: float = option(4.0, "wall-time budget of opa-oracle")
-    nofactor_minutes: float = option(2.0, "wall-time budget of nofactor and of nofactor-gt each")
+    oracle_minutes: float = option(3.0, "wall-time budget of opa-oracle")
+    nofactor_minutes: float = option(1.0, "wall-time budget of nofactor and of nofactor-gt each")
     baselines: str = option("opa-oracle,nofactor,nofactor-gt", "baselines trained beside OPA (comma-separated)")
     ceilings: str = option("gt-shift,gt-shift-fill", "ceilings scored beside them (they read the true future: "
                                                     "what moving object pixels could buy at best; empty: none)")

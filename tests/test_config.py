@@ -73,3 +73,21 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_bfloat16_units(monkeypatc
     said.clear()
     fixed = config_lib.load(TrainConfig, None, ["precision=32-true", "staged.cache.bf16=true"])
     assert with_machine_precision(fixed, said.append) == fixed and not said
+
+
+@pytest.mark.parametrize("name", ["cpu.yaml", "paper.yaml", "tiny.yaml", "pretrain-seg-cpu.yaml",
+                                  "pretrain-seg-paper.yaml", "quickstart.yaml"])
+def test_shipped_run_configs_load_with_what_they_promise(name):
+    # A key renamed in code must not leave a shipped config that only fails when someone runs it.
+    from opa.quickstart import QuickstartConfig
+    from opa.run_config import PretrainSegConfig, TrainConfig
+
+    kind = QuickstartConfig if name == "quickstart.yaml" else PretrainSegConfig if name.startswith("pretrain") \
+        else TrainConfig
+    cfg = config_lib.load(kind, CONFIGS / name)
+    if name == "paper.yaml":  # the paper's joint schedule, ResNet-50-FPN from COCO
+        assert cfg.schedule == "joint" and cfg.model.segmenter.backbone == "resnet50"
+    if name == "cpu.yaml":
+        assert cfg.schedule == "staged" and cfg.precision == "auto" and cfg.max_minutes == 15
+    if name == "quickstart.yaml":  # every stage has a wall-time bound, pre-training included
+        assert cfg.pretrain.max_minutes and cfg.opa_minutes and cfg.oracle_minutes and cfg.nofactor_minutes

@@ -338,7 +338,8 @@ def test_textures_repeat_without_a_seam():
     # Floors and walls repeat their texture every `span` units: where copies meet must look
     # like any other place inside one (the gradient, which cannot tile, spans the room instead).
     rng = np.random.default_rng(0)
-    for kind in set(sim.TEXTURE_FAMILIES) - {"gradient"}:
+    # sorted: a set's order follows the hash seed, and with it which draw each kind got (the test was flaky).
+    for kind in sorted(set(sim.TEXTURE_FAMILIES) - {"gradient"}):
         img = sim.make_texture(sim._sample_texture(rng, (kind,))).astype(float)
         for axis in (0, 1):
             rows = np.moveaxis(img, axis, 0)

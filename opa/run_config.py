@@ -46,9 +46,10 @@ def with_machine_precision(cfg: R, log: Callable[[str], None] = print) -> R:
     stage-1 cache (``staged.cache.bf16: auto``) and segmenter pre-training follow the same rule.
     """
     native = bf16_native(cfg.accelerator)
+    machine = "bf16-mixed" if native else "32-true"  # resolve_precision("auto", ...), computed once
     out, resolved = cfg, False
     if cfg.precision == "auto":
-        out, resolved = replace(out, precision=resolve_precision("auto", cfg.accelerator)), True
+        out, resolved = replace(out, precision=machine), True
     staged = getattr(cfg, "staged", None)
     if staged is not None and staged.cache.bf16 == "auto":
         out, resolved = replace(out, staged=replace(staged, cache=replace(staged.cache, bf16=native))), True
@@ -57,7 +58,7 @@ def with_machine_precision(cfg: R, log: Callable[[str], None] = print) -> R:
         pretrain = replace(pretrain, precision=resolve_precision("auto", pretrain.accelerator))
         out, resolved = replace(out, pretrain=pretrain), True
     if resolved:
-        log(f"precision auto -> {'bf16-mixed' if native else '32-true'}: this machine has {'' if native else 'no '}"
+        log(f"precision auto -> {machine}: this machine has {'' if native else 'no '}"
             "bfloat16 units (GPU, or CPU AMX / AVX512-BF16)")
     return out
 

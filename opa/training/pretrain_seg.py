@@ -244,7 +244,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
         log(f"{last}: resuming from step {torch.load(last, map_location='cpu', weights_only=False)['global_step']}")
     trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resuming else None)
     report["steps"] = trainer.global_step
-    if trainer.global_step < cfg.steps:
+    if cfg.max_minutes and trainer.global_step < cfg.steps:
         log(f"{out}: its {cfg.max_minutes:.1f} min were spent at step {trainer.global_step} of {cfg.steps}")
 
     seg = module.segmenter

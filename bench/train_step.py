@@ -1,4 +1,5 @@
-"""Steps per second of stage 1 (D and G on cached segmenter outputs) beside the joint step, one run.
+"""Steps per second of the dynamics stage (D alone) and stage 1 (D and G) on cached segmenter outputs beside
+the joint step, one run.
 
     python bench/train_step.py [--config configs/cpu.yaml] [--steps 3] [--stage1-steps 20] [--batch 4] [precision=32-true]
 
@@ -6,7 +7,8 @@ Random clips at the config's resolution, random-init weights. The joint step is 
 paper's (Mask R-CNN forward and backward on the input frame with L_seg, forward on the
 future frames, D, G); its time is split among those parts, the backward pass reported
 as a whole. The stage-1 step reads the same objects from memory, as the cache serves
-them (features in float16), and updates D and G only.
+them (features in float16), and updates D and G only; the dynamics-stage step reads them
+at ``staged.dynamics_batch_size`` clips of ``staged.dynamics_horizon`` steps and updates D only.
 """
 from __future__ import annotations
 
@@ -37,6 +39,7 @@ def main() -> None:
     ap.add_argument("--config", default="configs/cpu.yaml")
     ap.add_argument("--steps", type=int, default=3, help="joint steps timed")
     ap.add_argument("--stage1-steps", type=int, default=20, help="stage-1 steps timed")
+    ap.add_argument("--dynamics-steps", type=int, default=20, help="dynamics-stage steps timed")
     ap.add_argument("--batch", type=int, default=None, help="clips per step (default: the config's, for both)")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
@@ -56,24 +59,35 @@ def main() -> None:
     # Stage 1: the objects of every clip frame computed once, as the cache does.
     frames1 = torch.rand(batch1, t_len, 3, size, size)
     objects = find_objects(model, frames1)
-    opt1 = torch.optim.Adam([*model.dynamics.parameters(), *model.generator.parameters()], lr=1e-4)
 
     # As Lightning runs them: a bf16 precision puts the forward passes under bfloat16 autocast.
     def autocast():
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision.startswith("bf16"))
 
-    def stage1_step():
-        with autocast():
-            terms, _ = model.cached_losses(frames1, objects)
-        opt1.zero_grad()
-        terms["L"].backward()
-        opt1.step()
+    def seconds_per_step(loss, params, steps: int) -> float:
+        """Adam steps on ``loss()`` over ``params``, one warm-up first; mean seconds a step."""
+        opt_ = torch.optim.Adam(params, lr=1e-4)
 
-    stage1_step()  # warm-up
-    start = time.perf_counter()
-    for _ in range(args.stage1_steps):
-        stage1_step()
-    stage1 = (time.perf_counter() - start) / args.stage1_steps
+        def step():
+            with autocast():
+                value = loss()
+            opt_.zero_grad()
+            value.backward()
+            opt_.step()
+
+        step()
+        start = time.perf_counter()
+        for _ in range(steps):
+            step()
+        return (time.perf_counter() - start) / steps
+
+    stage1 = seconds_per_step(lambda: model.cached_losses(frames1, objects)[0]["L"],
+                              [*model.dynamics.parameters(), *model.generator.parameters()], args.stage1_steps)
+    # The dynamics stage: D alone on the objects of longer clips, more of them a step.
+    batch0 = cfg.staged.dynamics_batch_size
+    objects0 = find_objects(model, torch.rand(batch0, cfg.staged.dynamics_horizon + 1, 3, size, size))
+    dynamics = seconds_per_step(lambda: model.dynamics_losses(objects0)["L"], list(model.dynamics.parameters()),
+                                args.dynamics_steps)
 
     times: dict[str, float] = defaultdict(float)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
@@ -99,9 +113,12 @@ def main() -> None:
         joint_step()
     total = time.perf_counter() - start
     joint = total / args.steps
-    print(f"{args.config}: {size} px, {t_len - 1} predicted steps, {cfg.model.segmenter.backbone} segmenter, "
-          f"precision {cfg.precision}, {torch.get_num_threads()} threads")
+    print(f"{args.config}: {size} px, {t_len - 1} predicted steps ({cfg.staged.dynamics_horizon} in the dynamics "
+          f"stage), {cfg.model.segmenter.backbone} segmenter, D interaction {cfg.model.dynamics.interaction}, "
+          f"width {cfg.model.dynamics.width}, reduce {cfg.model.dynamics.reduce}, precision {cfg.precision}, "
+          f"{torch.get_num_threads()} threads")
     print(f"{'':<14}{'batch':>6}{'s/step':>9}{'steps/s':>9}{'clips/s':>9}")
+    print(f"{'dynamics':<14}{batch0:>6}{dynamics:>9.3f}{1 / dynamics:>9.2f}{batch0 / dynamics:>9.1f}")
     print(f"{'stage 1':<14}{batch1:>6}{stage1:>9.3f}{1 / stage1:>9.2f}{batch1 / stage1:>9.1f}")
     print(f"{'joint':<14}{batch:>6}{joint:>9.3f}{1 / joint:>9.2f}{batch / joint:>9.1f}")
     print(f"stage 1 takes {joint / stage1:.1f} x the joint step's steps/s ({joint * batch1 / (stage1 * batch):.1f} x its clips/s)")

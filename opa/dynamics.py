@@ -5,11 +5,14 @@
 Each entity's box x and patch p = (f, m) (RoIAlign features, 256 x 14 x 14,
 and mask, 1 x 14 x 14) are encoded to a latent; a fully connected network
 maps it to the next latent; decoders give the next box and a residual update
-of the patch. Entities are independent (as the authors'), except for the
-optional ``interaction: mean`` which also feeds each entity the mean latent of
-the others — a cheap way to let a falling block know about its neighbours.
-With ``velocity`` the state also carries each entity's last centre motion
-(x^t - x^{t-1}, zero at the input frame), a second-order D.
+of the patch. Entities are independent (as the authors', ``interaction: none``),
+or see each other: ``mean`` feeds each entity the mean latent of the others;
+``attention`` and ``graph`` pass messages between entities over
+``interaction_layers`` layers, each message computed from both entities' states
+and their relative geometry (centre offset, sizes; CVP's graph over entities,
+SlotFormer's attention over slots), so a block can see what it rests on and
+what rests on it. With ``velocity`` the state also carries each entity's last
+centre motion (x^t - x^{t-1}, zero at the input frame), a second-order D.
 
 Boxes are ``(cx, cy, w, h)`` normalised by the image size, so one model
 serves any resolution.
@@ -32,8 +35,18 @@ class DynamicsConfig:
     latent: int = option(64, "latent size per entity (the authors: 64)")
     hidden: int = option(64, "width of the fully connected network")
     layers: int = option(4, "hidden layers of the fully connected network (the paper: 4)")
+    width: int = option(128, "channels of the patch encoder's and decoder's convolutions (the authors: 128)")
+    reduce: int = option(
+        0, "a 1 x 1 convolution first takes the 257-channel patch to this many channels, and the decoder ends with "
+        "one back from them (0: none, the authors'): the 3 x 3 convolutions on 257 channels are most of D's cost, "
+        "which bounds the dynamics stage's steps on a CPU (bench/train_step.py)")
     resize: bool = option(False, "let box width/height change (the authors kept them fixed)")
-    interaction: Literal["none", "mean"] = option("none", "none: entities independent; mean: add the others' mean latent")
+    interaction: Literal["none", "mean", "attention", "graph"] = option(
+        "none", "none: entities independent (the paper); mean: add the others' mean latent; attention: "
+        "multi-head attention between entities whose keys and values see the pair's relative geometry; graph: "
+        "an MLP message per pair of entities, averaged (CVP)")
+    interaction_layers: int = option(2, "attention / graph: message-passing layers")
+    heads: int = option(4, "attention: heads (hidden must divide by it)")
     velocity: bool = option(
         False, "feed D each entity's last predicted centre motion (zero at the first step), so that it can "
         "accelerate: a block falling from rest moves 1 : 3 : 5 over three steps, and a D that sees only the box "
@@ -53,14 +66,16 @@ def cxcywh_to_xyxy(boxes: torch.Tensor, size: int | float) -> torch.Tensor:
 
 
 class PatchEncoder(nn.Module):
-    """257 x 14 x 14 patch -> latent (the authors' conv/pool stack)."""
+    """257 x 14 x 14 patch -> latent (the authors' conv/pool stack, optionally after a 1 x 1 reduction)."""
 
-    def __init__(self, in_ch: int, latent: int):
+    def __init__(self, in_ch: int, latent: int, width: int = 128, reduce: int = 0):
         super().__init__()
+        head: list[nn.Module] = [nn.Conv2d(in_ch, reduce, 1), nn.ReLU()] if reduce else []
         self.net = nn.Sequential(
-            nn.Conv2d(in_ch, 128, 3, padding=1), nn.ReLU(), nn.MaxPool2d(3, 2),
-            nn.Conv2d(128, 128, 3, padding=1), nn.ReLU(), nn.MaxPool2d(3, 2),
-            nn.Conv2d(128, latent, 3, padding=1), nn.AdaptiveAvgPool2d(1),
+            *head,
+            nn.Conv2d(reduce or in_ch, width, 3, padding=1), nn.ReLU(), nn.MaxPool2d(3, 2),
+            nn.Conv2d(width, width, 3, padding=1), nn.ReLU(), nn.MaxPool2d(3, 2),
+            nn.Conv2d(width, latent, 3, padding=1), nn.AdaptiveAvgPool2d(1),
         )
 
     def forward(self, p: torch.Tensor) -> torch.Tensor:
@@ -68,15 +83,18 @@ class PatchEncoder(nn.Module):
 
 
 class PatchDecoder(nn.Module):
-    """Latent -> patch update: transposed convs 1 -> 4 -> 7 -> 14; last layer zero so D starts as identity."""
+    """Latent -> patch update: transposed convs 1 -> 4 -> 7 -> 14 (then a 1 x 1 expansion back to the patch's
+    channels when ``reduce``); last layer zero so D starts as identity."""
 
-    def __init__(self, latent: int, out_ch: int, patch_size: int):
+    def __init__(self, latent: int, out_ch: int, patch_size: int, width: int = 128, reduce: int = 0):
         super().__init__()
         self.patch_size = patch_size
+        tail: list[nn.Module] = [nn.ReLU(), nn.Conv2d(reduce, out_ch, 1)] if reduce else []
         self.net = nn.Sequential(
-            nn.ConvTranspose2d(latent, 128, 4), nn.ReLU(),  # 1 -> 4
-            nn.ConvTranspose2d(128, 128, 3, stride=2, padding=1), nn.ReLU(),  # 4 -> 7
-            nn.ConvTranspose2d(128, out_ch, 4, stride=2, padding=1),  # 7 -> 14
+            nn.ConvTranspose2d(latent, width, 4), nn.ReLU(),  # 1 -> 4
+            nn.ConvTranspose2d(width, width, 3, stride=2, padding=1), nn.ReLU(),  # 4 -> 7
+            nn.ConvTranspose2d(width, reduce or out_ch, 4, stride=2, padding=1),  # 7 -> 14
+            *tail,
         )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
@@ -88,6 +106,72 @@ class PatchDecoder(nn.Module):
         return out
 
 
+def pair_geometry(boxes: torch.Tensor, velocity: torch.Tensor | None = None) -> torch.Tensor:
+    """Relative geometry of every ordered pair (i, j) of entities: (B, N, N, 6 or 8).
+
+    The offset of j's centre from i's, both sizes, and with ``velocity`` j's motion relative
+    to i's; scaled by 5 so that neighbouring blocks (~0.1 of the image apart) give inputs ~0.5.
+    """
+    c, wh = boxes[..., :2], boxes[..., 2:]
+    n = boxes.shape[1]
+    parts = [c[:, None] - c[:, :, None], wh[:, :, None].expand(-1, -1, n, -1), wh[:, None].expand(-1, n, -1, -1)]
+    if velocity is not None:
+        parts.append(2 * (velocity[:, None] - velocity[:, :, None]))  # x 5 x 2: motions are ~0.01-0.05
+    return 5 * torch.cat(parts, -1)
+
+
+class Relational(nn.Module):
+    """Message passing between the entities of an image (the ``attention`` and ``graph`` interactions).
+
+    Layer l updates every entity's state h_i from messages of the other valid entities j:
+    attention: h_i += sum_j softmax_j(q_i . k_ij) v_ij with k_ij, v_ij = W [h_j, g_ij];
+    graph: h_i += mean_j MLP([h_i, h_j, g_ij]); each followed by a residual MLP. g_ij is
+    :func:`pair_geometry`. An entity alone in its image gets no message.
+    """
+
+    def __init__(self, kind: str, width: int, geometry: int, layers: int, heads: int):
+        super().__init__()
+        if kind == "attention" and width % heads:
+            raise ValueError(f"dynamics.hidden {width} must be a multiple of dynamics.heads {heads}")
+        self.kind, self.heads = kind, heads
+        self.norms = nn.ModuleList(nn.LayerNorm(width) for _ in range(layers))
+        if kind == "attention":
+            self.q = nn.ModuleList(nn.Linear(width, width) for _ in range(layers))
+            self.kv = nn.ModuleList(nn.Linear(width + geometry, 2 * width) for _ in range(layers))
+            self.o = nn.ModuleList(nn.Linear(width, width) for _ in range(layers))
+        else:
+            self.msg = nn.ModuleList(nn.Sequential(nn.Linear(2 * width + geometry, width), nn.ReLU(),
+                                                   nn.Linear(width, width)) for _ in range(layers))
+        self.ffn = nn.ModuleList(nn.Sequential(nn.LayerNorm(width), nn.Linear(width, 2 * width), nn.ReLU(),
+                                               nn.Linear(2 * width, width)) for _ in range(layers))
+
+    def forward(self, h: torch.Tensor, geometry: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """h (B, N, W) entity states, geometry (B, N, N, G) of pairs (i, j), valid (B, N) -> new states."""
+        b, n, w = h.shape
+        # Pair (i, j) carries a message when j is valid and j != i.
+        link = valid[:, None, :] & ~torch.eye(n, dtype=torch.bool, device=h.device)[None]
+        anyone = link.any(-1, keepdim=True)  # (B, N, 1)
+        for l, norm in enumerate(self.norms):
+            x = norm(h)
+            xj = x[:, None].expand(-1, n, -1, -1)  # (B, N_i, N_j, W)
+            if self.kind == "attention":
+                d = w // self.heads
+                q = self.q[l](x).view(b, n, 1, self.heads, d)
+                k, v = self.kv[l](torch.cat([xj, geometry], -1)).view(b, n, n, 2, self.heads, d).unbind(3)
+                logits = (q * k).sum(-1) / d ** 0.5  # (B, N_i, N_j, heads)
+                # A finite fill, then zeroed: a row with no link gets no message and no NaN.
+                logits = logits.masked_fill(~link[..., None], -1e4)
+                att = torch.softmax(logits, 2) * link[..., None]
+                msg = self.o[l]((att[..., None] * v).sum(2).reshape(b, n, w))
+            else:
+                xi = x[:, :, None].expand(-1, -1, n, -1)
+                m = self.msg[l](torch.cat([xi, xj, geometry], -1)) * link[..., None]
+                msg = m.sum(2) / link.sum(-1, keepdim=True).clamp(min=1)
+            h = h + msg * anyone
+            h = h + self.ffn[l](h)
+        return h
+
+
 class Dynamics(nn.Module):
     """D: (box, patch) of N entities at t -> (box, patch) at t+1 (Eq. 1)."""
 
@@ -95,17 +179,19 @@ class Dynamics(nn.Module):
         super().__init__()
         self.cfg = cfg
         ch = cfg.feature_channels + 1  # features and mask
-        self.encoder = PatchEncoder(ch, cfg.latent)
+        self.encoder = PatchEncoder(ch, cfg.latent, cfg.width, cfg.reduce)
         inp = cfg.latent + 4 + (cfg.latent if cfg.interaction == "mean" else 0) + (2 if cfg.velocity else 0)
         layers: list[nn.Module] = [nn.Linear(inp, cfg.hidden), nn.ReLU()]
         for _ in range(cfg.layers):
             layers += [nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU()]
         self.mlp = nn.Sequential(*layers)
+        self.relational = (Relational(cfg.interaction, cfg.hidden, 8 if cfg.velocity else 6, cfg.interaction_layers,
+                                      cfg.heads) if cfg.interaction in ("attention", "graph") else None)
         self.to_latent = nn.Linear(cfg.hidden, cfg.latent)
         self.to_box = nn.Linear(cfg.hidden, 4)
         nn.init.zeros_(self.to_box.weight)  # start from "nothing moves"
         nn.init.zeros_(self.to_box.bias)
-        self.decoder = PatchDecoder(cfg.latent, ch, cfg.patch_size)
+        self.decoder = PatchDecoder(cfg.latent, ch, cfg.patch_size, cfg.width, cfg.reduce)
         # An ablation, not a config: boxes held where they are (``opa evaluate --baselines static``
         # asks whether D's motion is worth anything beyond what G does with the objects in place).
         self.hold_boxes = False
@@ -124,16 +210,21 @@ class Dynamics(nn.Module):
         patch = torch.cat([feats, masks[:, :, None]], 2).flatten(0, 1)  # (B*N, C+1, P, P)
         z = self.encoder(patch).view(b, n, -1)
         inputs = [z, boxes]
+        alive = valid if valid is not None else torch.ones(b, n, dtype=torch.bool, device=z.device)
+        v = None
+        if self.cfg.velocity:
+            v = boxes.new_zeros(b, n, 2) if velocity is None else velocity.to(boxes.dtype)
         if self.cfg.interaction == "mean":
-            w = (valid if valid is not None else torch.ones(b, n, dtype=torch.bool, device=z.device)).float()
+            w = alive.float()
             total = (z * w[..., None]).sum(1, keepdim=True)
             others = (total - z * w[..., None]) / (w.sum(1, keepdim=True)[..., None] - w[..., None]).clamp(min=1)
             inputs.append(others)
-        if self.cfg.velocity:
-            v = boxes.new_zeros(b, n, 2) if velocity is None else velocity.to(boxes.dtype)
+        if v is not None:
             # x10: a step's motion is ~0.01-0.05 of the image, the other inputs are ~0.1-1.
             inputs.append(10 * v)
         h = self.mlp(torch.cat(inputs, -1))
+        if self.relational is not None:
+            h = self.relational(h, pair_geometry(boxes, v).to(h.dtype), alive)
         dbox = self.to_box(h)
         if self.hold_boxes:
             dbox = torch.zeros_like(dbox)

@@ -14,7 +14,7 @@ pseudo labels, so the segmenter keeps learning during joint training.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Literal, Sequence
 
 import torch
@@ -36,6 +36,10 @@ class LossConfig:
     alpha: float = option(1.0, "weight of the foreground term of L_pred (Eq. 10)")
     con_box: float = option(1.0, "weight of the box term of L_con (boxes are normalised to [0, 1])")
     con_patch: float = option(1e-2, "weight of the masked-feature term of L_con (RoIAlign features are large)")
+    pred_trains_dynamics: bool = option(
+        True, "L_pred's gradient reaches D through G (the paper: everything trains jointly); false: D learns where "
+        "objects go and what they look like from L_con alone, and L_pred trains G. Measured on the oracle "
+        "(docs/results.md): with it on, the rendering stages undid part of what the dynamics stage taught D")
     seg_frames: Literal["first", "all"] = option(
         "first", "frames whose pseudo labels give L_seg: the input frame only, or every clip frame")
 
@@ -50,10 +54,16 @@ class ModelConfig:
     min_score: float = option(
         0.0, "detections scoring below this are not entities (0: the top N whatever their score); where the "
         "segmenter is unsure, as on a look it never saw, the frame is then copied rather than painted over")
+    target_min_score: float = option(
+        0.0, "future detections scoring below this are no L_con targets (0: every detection, the authors'): a weak "
+        "segmenter's unsure detections teach D motion that is association noise")
     association: Literal["nearest", "hungarian"] = option(
         "nearest", "nearest: each entity takes the nearest detection (the authors'); hungarian: one-to-one")
     gate: float | None = option(0.25, "hungarian: leave pairs farther apart than this (image fraction) unmatched")
     freeze_segmenter: bool = option(False, "keep the segmenter fixed in joint training (off: it trains, as the paper)")
+    velocity_gate: float = option(
+        0.1, "with clips.context > 1: an entity's partner in the context frame before lies at most this far away "
+        "(image fraction); farther, or none, and it starts at rest")
     copy_from: Literal["previous", "input"] = option(
         "previous", "the frame G copies background and object pixels from at each step: previous = the previous "
         "predicted frame (Eq. 7 read literally, the paper); input = the last real frame, with the objects' boxes "
@@ -86,10 +96,16 @@ class FrameObjects:
     feats: torch.Tensor  # (B, T, D, C, P, P)
     count: torch.Tensor  # (B, T) slots in use
 
+    def since(self, t: int) -> "FrameObjects":
+        """The objects of clip frames t, t+1, ... (the input frame on, for clips with earlier context frames)."""
+        return FrameObjects(self.boxes[:, t:], self.scores[:, t:], self.masks[:, t:], self.feats[:, t:],
+                            self.count[:, t:])
+
     def detections(self, t: int) -> list[Detections]:
-        """Clip frame ``t``'s objects as the segmenter's :class:`Detections`, one per clip."""
+        """Clip frame ``t``'s objects as the segmenter's :class:`Detections`, one per clip; features as stored
+        (float16 from a cache: the consumers convert the rows they take, not every slot)."""
         return [Detections(boxes=self.boxes[b, t, :n], scores=self.scores[b, t, :n], masks=self.masks[b, t, :n],
-                           features=self.feats[b, t, :n].float())
+                           features=self.feats[b, t, :n])
                 for b, n in enumerate(self.count[:, t].tolist())]
 
 
@@ -222,26 +238,66 @@ class OPA(nn.Module):
         object pixels from); by default ``state`` itself, the paper's I^t and x_seg^t.
         """
         source = state if source is None else source
-        boxes, feats, masks = self.dynamics(state.boxes, state.feats, state.masks, state.valid, state.velocity)
+        nxt = self.advance(state)
+        boxes, feats, masks = nxt.boxes, nxt.feats, nxt.masks
+        if not self.cfg.loss.pred_trains_dynamics:
+            boxes, feats, masks = boxes.detach(), feats.detach(), masks.detach()
         out = self.generator(image, source.boxes, source.masks, boxes, feats, masks, state.valid)
-        nxt = Entities(boxes, feats, masks, state.valid, state.scores, velocity=boxes[..., :2] - state.boxes[..., :2])
         out.update({"boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
                     "feats": feats, "valid": state.valid, "scores": state.scores})
         return nxt, out
 
-    def rollout(self, image: torch.Tensor, steps: int, gt: dict[str, torch.Tensor] | None = None
-                ) -> list[dict[str, Any]]:
+    def advance(self, state: Entities) -> Entities:
+        """D's step alone (Eq. 1): the entities at t+1, their velocity the centres' motion of this step."""
+        boxes, feats, masks = self.dynamics(state.boxes, state.feats, state.masks, state.valid, state.velocity)
+        return Entities(boxes, feats, masks, state.valid, state.scores, velocity=boxes[..., :2] - state.boxes[..., :2])
+
+    # Evaluation hands rollout() the frames before the input frame (clips.context > 1).
+    takes_history = True
+
+    def rollout(self, image: torch.Tensor, steps: int, gt: dict[str, torch.Tensor] | None = None,
+                history: torch.Tensor | None = None) -> list[dict[str, Any]]:
         """From one frame (B, 3, S, S), ``steps`` predicted frames; each predicted frame feeds the next step.
 
-        ``gt`` (the clip's ground truth, its frame 0 the input) only for the oracle.
+        ``history`` (B, C-1, 3, S, S): the context frames before ``image``, oldest first; the
+        entities then start with the centre motion observed from the last of them
+        (:meth:`observe_velocity`). ``gt`` (the clip's ground truth, its frame C-1 the input)
+        only for the oracle.
         """
+        c0 = 0 if history is None else history.shape[1]
         if self.oracle:
             if gt is None or "masks" not in gt:
                 raise ValueError("opa-oracle needs the input frame's ground-truth boxes and masks")
-            state, _ = self.encode_gt(image, gt)
+            state, order = self.encode_gt(image, gt, c0)
+            if c0:
+                state = self.observe_velocity(state, self.encode_gt(history[:, -1], gt, c0 - 1, order)[0], order)
         else:
             state, _ = self.encode(image)
+            if c0:
+                with torch.no_grad():
+                    earlier, _ = self.encode(history[:, -1])
+                state = self.observe_velocity(state, earlier)
         return self._roll(image, state, steps)
+
+    def observe_velocity(self, state: Entities, earlier: Entities, order: torch.Tensor | None = None) -> Entities:
+        """``state`` with each entity's centre motion since the context frame before: x^t - x^{t-1}.
+
+        The oracle's entities (``order`` given) are the same objects in both frames; the
+        segmenter's are associated one to one by centroid (Hungarian, no pair farther
+        apart than ``velocity_gate``). An entity with no partner starts at rest.
+        """
+        motion = state.boxes[..., :2] - earlier.boxes[..., :2]
+        if order is not None:
+            velocity = torch.where((state.valid & earlier.valid)[..., None], motion, torch.zeros_like(motion))
+        else:
+            velocity = torch.zeros_like(motion)
+            for i in range(state.boxes.shape[0]):
+                kept = torch.nonzero(earlier.valid[i]).flatten()
+                idx = associate(state.boxes[i, :, :2], state.valid[i], earlier.boxes[i, kept, :2], "hungarian",
+                                self.cfg.velocity_gate)
+                ok = idx >= 0
+                velocity[i, ok] = state.boxes[i, ok, :2] - earlier.boxes[i, kept[idx[ok]], :2]
+        return replace(state, velocity=velocity.detach().float())
 
     def _roll(self, image: torch.Tensor, state: Entities, steps: int,
               on_step: Callable[[int, Entities, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
@@ -274,6 +330,10 @@ class OPA(nn.Module):
         t_masks = torch.zeros_like(pred.masks, dtype=torch.float32)
         matched = torch.zeros_like(pred.valid)
         for i, d in enumerate(dets):
+            if self.cfg.target_min_score > 0:
+                keep = torch.nonzero(d.scores.detach() >= self.cfg.target_min_score).flatten()
+                d = Detections(boxes=d.boxes[keep], scores=d.scores[keep], masks=d.masks[keep],
+                               features=d.features[keep])
             det_boxes = xyxy_to_cxcywh(d.boxes.float(), self.image_size)
             idx = associate(pred.boxes[i, :, :2], pred.valid[i], det_boxes[:, :2], self.cfg.association,
                             self.cfg.gate if self.cfg.association == "hungarian" else None)
@@ -294,38 +354,50 @@ class OPA(nn.Module):
         return {"boxes": ent.boxes, "feats": ent.feats, "masks": ent.masks, "matched": ent.valid}
 
     def losses(self, frames: torch.Tensor, targets: list[list[dict[str, torch.Tensor]]] | None = None,
-               gt: dict[str, torch.Tensor] | None = None) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
-        """L (Eq. 11) on a batch of clips (B, 1 + K, 3, S, S); ``targets[t]`` are frame t's pseudo labels.
+               gt: dict[str, torch.Tensor] | None = None, context: int = 1
+               ) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+        """L (Eq. 11) on a batch of clips (B, C + K, 3, S, S); ``targets[t]`` are frame t's pseudo labels.
 
         The paper's joint step: the segmenter finds the entities of the input frame (and
         learns from L_seg), and its detections on the real future frames, associated with
         the predicted entities, are the targets. ``gt`` (the clips' ground truth) is read by
-        the oracle only. Returns the loss terms (``L``, ``L_pred``, ``L_con``, ``L_seg`` and
-        parts) and the rollout.
+        the oracle only. With ``context`` C > 1 the input is clip frame C-1, and the entities
+        start with the motion observed from frame C-2. Returns the loss terms (``L``,
+        ``L_pred``, ``L_con``, ``L_seg`` and parts) and the rollout.
         """
         lc = self.cfg.loss
-        k_steps = frames.shape[1] - 1
+        c0 = context - 1
+        k_steps = frames.shape[1] - context
         use_seg = targets is not None and lc.c2 > 0 and not self.cfg.freeze_segmenter
         b = frames.shape[0]
         if self.oracle:
             if gt is None or "masks" not in gt:
                 raise ValueError("opa-oracle trains on ground-truth boxes and masks; the clips have none")
-            state, order = self.encode_gt(frames[:, 0], gt)
-            seg = self.segmenter.losses(frames[:, 0], targets[0]) if use_seg else {}
+            state, order = self.encode_gt(frames[:, c0], gt, c0)
+            if c0:
+                with torch.no_grad():
+                    state = self.observe_velocity(state, self.encode_gt(frames[:, c0 - 1], gt, c0 - 1, order)[0],
+                                                  order)
+            seg = self.segmenter.losses(frames[:, c0], targets[c0]) if use_seg else {}
 
             def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
-                return self._oracle_targets(frames[:, k], gt, k, order)
+                return self._oracle_targets(frames[:, c0 + k], gt, c0 + k, order)
         else:
-            state, seg = self.encode(frames[:, 0], targets[0] if use_seg else None)
+            state, seg = self.encode(frames[:, c0], targets[c0] if use_seg else None)
+            if c0:
+                # As the future frames' targets: no gradient, and BatchNorm's statistics left alone.
+                earlier = select_entities(self.segmenter.detect_targets(frames[:, c0 - 1]), self.cfg.entities,
+                                          self.image_size, self.cfg.dynamics.patch_size, self.cfg.min_score)
+                state = self.observe_velocity(state, earlier)
             # The real future frames' detections only pick targets: one batched pass, no gradient.
-            future = self.segmenter.detect_targets(frames[:, 1:].flatten(0, 1)) if k_steps else []
+            future = self.segmenter.detect_targets(frames[:, context:].flatten(0, 1)) if k_steps else []
 
             def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
                 return self._future_targets([future[i * k_steps + (k - 1)] for i in range(b)], pred)
         seg_terms = [seg] if seg else []
         if use_seg and lc.seg_frames == "all":
-            seg_terms += [self.segmenter.losses(frames[:, k], targets[k]) for k in range(1, k_steps + 1)]
-        terms, outs = self.prediction_losses(frames, state, targets_at)
+            seg_terms += [self.segmenter.losses(frames[:, c0 + k], targets[c0 + k]) for k in range(1, k_steps + 1)]
+        terms, outs = self.prediction_losses(frames[:, c0:], state, targets_at)
         terms["L_seg"] = torch.stack([s["L_seg"] for s in seg_terms]).mean() if seg_terms else frames.new_zeros(())
         for name in ("L_cls", "L_box", "L_mask", "L_obj", "L_reg"):
             if seg_terms:
@@ -333,7 +405,7 @@ class OPA(nn.Module):
         terms["L"] = terms["L"] + lc.c2 * terms["L_seg"]
         return terms, outs
 
-    def cached_losses(self, frames: torch.Tensor, objects: FrameObjects
+    def cached_losses(self, frames: torch.Tensor, objects: FrameObjects, context: int = 1
                       ) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
         """L_pred + c1 L_con (Eqs. 10, 2) from objects found once (stage 1 of the staged schedule).
 
@@ -342,30 +414,75 @@ class OPA(nn.Module):
         (associated by box centroids, or, for the oracle, the same ground-truth object).
         No Mask R-CNN pass, so only D and G learn.
         """
-        state, order = self._cached_entities(objects)
+        state, order = self._cached_entities(objects, context)
+        return self.prediction_losses(frames[:, context - 1:], state,
+                                      self._cached_targets(objects.since(context - 1), order))
+
+    def _cached_targets(self, objects: FrameObjects, order: torch.Tensor | None
+                        ) -> Callable[[int, Entities], dict[str, torch.Tensor]]:
+        """``targets_at(k, predicted)`` of :meth:`prediction_losses` from cached frame k's objects: the
+        detections associated with the predicted entities, or the oracle's same ground-truth objects."""
         if self.oracle:
+            assert order is not None
+
             def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
                 ent = _slots(objects, k, order, self.image_size)
                 return {"boxes": ent.boxes, "feats": ent.feats, "masks": ent.masks, "matched": ent.valid}
         else:
             def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
                 return self._future_targets(objects.detections(k), pred)
-        return self.prediction_losses(frames, state, targets_at)
+        return targets_at
 
-    def cached_rollout(self, image: torch.Tensor, objects: FrameObjects, steps: int) -> list[dict[str, Any]]:
-        """:meth:`rollout` with the input frame's objects read from a stage-1 cache."""
-        return self._roll(image, self._cached_entities(objects)[0], steps)
+    def dynamics_losses(self, objects: FrameObjects, context: int = 1) -> dict[str, torch.Tensor]:
+        """c1 L_con (Eq. 2) alone, over D's rollout along the cached clip: the dynamics stage.
 
-    def _cached_entities(self, objects: FrameObjects) -> tuple[Entities, torch.Tensor | None]:
-        """Entities of cached frame 0 as :meth:`encode` (top N by score) or :meth:`encode_gt` (largest N
-        visible objects, whose slots it also returns) would make them."""
+        D rolls the entities of cached frame 0 forward through every later clip frame, each
+        step's prediction feeding the next, against that frame's associated detections (or the
+        oracle's ground truth); G renders nothing, so a step costs D alone. ``L_con_box_static``
+        is the box term of holding every box where it was found: what D has to beat.
+        """
+        lc = self.cfg.loss
+        state, order = self._cached_entities(objects, context)
+        first = state
+        targets_at = self._cached_targets(objects.since(context - 1), order)
+        box, patch, static = [], [], []
+        for k in range(1, objects.boxes.shape[1] - context + 1):
+            state = self.advance(state)
+            tgt = targets_at(k, state)
+            b, p = _consistency(state, tgt)
+            box.append(b)
+            patch.append(p)
+            with torch.no_grad():
+                static.append(_consistency(first, tgt)[0])
+        terms = {"L_con_box": torch.stack(box).mean(), "L_con_patch": torch.stack(patch).mean(),
+                 "L_con_box_static": torch.stack(static).mean()}
+        terms["L_con"] = lc.con_box * terms["L_con_box"] + lc.con_patch * terms["L_con_patch"]
+        terms["L"] = lc.c1 * terms["L_con"]
+        return terms
+
+    def cached_rollout(self, image: torch.Tensor, objects: FrameObjects, steps: int, context: int = 1
+                       ) -> list[dict[str, Any]]:
+        """:meth:`rollout` with the input frame's (clip frame ``context`` - 1) objects read from a stage-1 cache."""
+        return self._roll(image, self._cached_entities(objects, context)[0], steps)
+
+    def _cached_entities(self, objects: FrameObjects, context: int = 1) -> tuple[Entities, torch.Tensor | None]:
+        """Entities of cached frame ``context`` - 1 as :meth:`encode` (top N by score) or :meth:`encode_gt`
+        (largest N visible objects, whose slots it also returns) would make them, with the motion observed
+        from the frame before when there is one."""
+        t = context - 1
         if not self.oracle:
-            return select_entities(objects.detections(0), self.cfg.entities, self.image_size,
-                                   self.cfg.dynamics.patch_size, self.cfg.min_score), None
+            def at(f: int) -> Entities:
+                return select_entities(objects.detections(f), self.cfg.entities, self.image_size,
+                                       self.cfg.dynamics.patch_size, self.cfg.min_score)
+
+            state = at(t)
+            return (self.observe_velocity(state, at(t - 1)) if t else state), None
         valid = torch.arange(objects.boxes.shape[2], device=objects.boxes.device)[None] < objects.count[:, :1]
         order = largest_visible({"boxes": objects.boxes, "visible": objects.scores > 0, "valid": valid},
-                                0, self.cfg.entities)
-        return _slots(objects, 0, order, self.image_size), order
+                                t, self.cfg.entities)
+        state = _slots(objects, t, order, self.image_size)
+        return (self.observe_velocity(state, _slots(objects, t - 1, order, self.image_size), order) if t
+                else state), order
 
     def prediction_losses(self, frames: torch.Tensor, state: Entities,
                           targets_at: Callable[[int, Entities], dict[str, torch.Tensor]]
@@ -391,13 +508,9 @@ class OPA(nn.Module):
             fg = ((u * (out["I_hat"] - real)) ** 2).sum() / (u.sum() * real.shape[1]).clamp(min=1.0)
             parts["L_fg"].append(fg)
             parts["L_pred"].append(F.mse_loss(out["I_hat"], real) + F.mse_loss(out["I_un"], real) + lc.alpha * fg)
-            w = tgt["matched"].float()
-            denom = w.sum().clamp(min=1.0)
-            box_err = ((pred.boxes - tgt["boxes"]) ** 2).sum(-1)
-            patch_err = ((pred.masks[:, :, None] * pred.feats - tgt["masks"][:, :, None] * tgt["feats"]) ** 2
-                         ).mean(dim=(2, 3, 4))
-            parts["L_con_box"].append((box_err * w).sum() / denom)
-            parts["L_con_patch"].append((patch_err * w).sum() / denom)
+            box, patch = _consistency(pred, tgt)
+            parts["L_con_box"].append(box)
+            parts["L_con_patch"].append(patch)
             parts["L_con"].append(lc.con_box * parts["L_con_box"][-1] + lc.con_patch * parts["L_con_patch"][-1])
             out["target"] = tgt
 
@@ -406,6 +519,17 @@ class OPA(nn.Module):
         terms = {k: torch.stack(v).mean() if v else zero for k, v in parts.items()}
         terms["L"] = terms["L_pred"] + lc.c1 * terms["L_con"]
         return terms, outs
+
+
+def _consistency(pred: Entities, tgt: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """L_con's two terms (Eq. 2) over the entities with an associated target: the squared box error
+    ||x_dyn - x_seg||^2 and the masked-feature error ||m_dyn f_dyn - m_seg f_seg||^2 (a mean per element)."""
+    w = tgt["matched"].float()
+    denom = w.sum().clamp(min=1.0)
+    box_err = ((pred.boxes - tgt["boxes"]) ** 2).sum(-1)
+    patch_err = ((pred.masks[:, :, None] * pred.feats - tgt["masks"][:, :, None] * tgt["feats"]) ** 2
+                 ).mean(dim=(2, 3, 4))
+    return (box_err * w).sum() / denom, (patch_err * w).sum() / denom
 
 
 def _slots(objects: FrameObjects, t: int, order: torch.Tensor, image_size: int) -> Entities:

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from opa.config import option
-from opa.data.clips import largest_visible
+from opa.data.clips import gt_since, largest_visible
 from opa.dynamics import xyxy_to_cxcywh
 
 
@@ -100,9 +100,13 @@ class NoFactor(nn.Module):
             outs.append({"I_hat": self.decode(z)})
         return z, outs
 
-    def losses(self, frames: torch.Tensor, targets: Any = None, gt: dict[str, torch.Tensor] | None = None
-               ) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
-        """L = mean_k ||I_hat^{t+k} - I^{t+k}||^2 + reconstruction * ||D(E(I^t)) - I^t||^2."""
+    def losses(self, frames: torch.Tensor, targets: Any = None, gt: dict[str, torch.Tensor] | None = None,
+               context: int = 1) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+        """L = mean_k ||I_hat^{t+k} - I^{t+k}||^2 + reconstruction * ||D(E(I^t)) - I^t||^2.
+
+        It predicts from the last context frame alone: earlier ones (``context`` > 1) are dropped.
+        """
+        frames, gt = frames[:, context - 1:], gt_since(gt, context - 1)
         _, outs = self._run(frames[:, 0], frames.shape[1] - 1, gt)
         pred = torch.stack([o["I_hat"] for o in outs], 1) if outs else frames[:, 1:]
         l_pred = F.mse_loss(pred, frames[:, 1:])

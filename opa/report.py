@@ -48,12 +48,19 @@ def metrics_table(report: dict[str, Any]) -> str:
     for name, v in report["models"].items():
         o = v.get("objects")
         if o:
+            motion = o.get("motion")  # reports written before the static comparison lack it
+            steps = motion["per_step"] if motion else []
             obj_rows.append([name, f"{o['matched']}/{o['objects']}",
                              ", ".join(fmt(s["mean"], 2) for s in o["centre_error_px"]),
+                             ", ".join(fmt(s["ms"], 1) for s in steps) or "–",
+                             ", ".join(fmt(s["static_ms"], 1) for s in steps) or "–",
+                             fmt(motion["all"]["ms_ratio"], 3) if motion else "–",
                              ", ".join(fmt(s["mean"], 3) for s in o["mask_iou"])])
     if obj_rows:
-        out += ("<p>Objects matched to ground truth at the input frame (IoU ≥ 0.5), per predicted step:</p>"
-                + _table(["model", "matched", "centre error (px)", "mask IoU"], obj_rows))
+        out += ("<p>Objects matched to ground truth at the input frame (IoU ≥ 0.5), per predicted step; "
+                "static holds every box where it was found (below 1: D's motion beats not moving):</p>"
+                + _table(["model", "matched", "centre error (px)", "mean sq. error (px²)", "static's (px²)",
+                          "ratio to static, all steps", "mask IoU"], obj_rows))
     return out
 
 

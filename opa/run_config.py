@@ -133,11 +133,19 @@ class OptimConfig:
 
 @dataclass
 class StagedConfig:
-    """The staged schedule: stage 1 trains D and G on the segmenter's outputs computed once, stage 2 is joint."""
+    """The staged schedule on the segmenter's outputs computed once (the cache): the dynamics stage trains D
+    alone on them, stage 1 trains D and G on them, stage 2 is joint."""
 
-    share: float = option(0.7, "share of max_minutes (or of max_steps) that stage 1 takes, cache building "
-                               "included; stage 2 (the paper's joint training) gets the rest")
-    epochs: int = option(2, "stage-1 epochs when neither max_minutes nor max_steps bounds the run")
+    share: float = option(0.7, "share of max_minutes (or of max_steps) that the cached stages (the dynamics stage "
+                               "and stage 1) take, cache building included; stage 2 (the paper's joint training) "
+                               "gets the rest")
+    dynamics_share: float = option(
+        0.0, "share of the training time after caching (or of max_steps) that the dynamics stage takes first: D "
+        "alone learns L_con along cached clips, no frame rendered, so it takes many more steps than stage 1 in "
+        "the same time; 0: no dynamics stage. It comes out of the cached stages' share")
+    dynamics_batch_size: int = option(16, "clips per dynamics-stage step")
+    dynamics_horizon: int = option(3, "predicted steps of a dynamics-stage clip (its stride and starts are clips')")
+    epochs: int = option(2, "epochs of each cached stage when neither max_minutes nor max_steps bounds the run")
     epoch_steps: int = option(50, "steps in a stage-1 epoch (validation, checkpoint and learning-rate decay "
                                    "happen once an epoch)")
     batch_size: int | None = option(None, "clips per stage-1 step (unset: batch_size)")
@@ -146,6 +154,12 @@ class StagedConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.share <= 1.0:
             raise ValueError(f"staged.share must be in [0, 1], got {self.share}")
+        if not 0.0 <= self.dynamics_share <= self.share:
+            raise ValueError(f"staged.dynamics_share must be in [0, staged.share = {self.share}], got "
+                             f"{self.dynamics_share}")
+        if self.dynamics_batch_size < 1 or self.dynamics_horizon < 1:
+            raise ValueError(f"staged.dynamics_batch_size and dynamics_horizon must be positive, got "
+                             f"{self.dynamics_batch_size}, {self.dynamics_horizon}")
         if self.epoch_steps < 1:
             raise ValueError(f"staged.epoch_steps must be positive, got {self.epoch_steps}")
 
@@ -181,6 +195,10 @@ class TrainConfig(RunConfig):
             if c.size != self.model.segmenter.image_size:
                 raise ValueError(f"clip size {c.size} must equal model.segmenter.image_size "
                                  f"{self.model.segmenter.image_size}")
+        # Earlier context frames give OPA's entities their observed motion, which only a second-order D reads.
+        if self.method in ("opa", "opa-oracle") and self.clips.context > 1 and not self.model.dynamics.velocity:
+            raise ValueError(f"clips.context {self.clips.context} starts D from the motion observed between the "
+                             f"context frames, which only a D with model.dynamics.velocity=true reads; set it")
 
 
 def uses_segmenter(cfg: TrainConfig) -> bool:

@@ -231,6 +231,20 @@ def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs
                      tmp_path, _eval_cfg(), log=QUIET)
 
 
+def test_motion_is_scored_against_holding_every_box_still(runs, tiny_labels, tmp_path):
+    rep = evaluate_run(tiny_labels, runs / "opa-oracle", ["static"], tmp_path, _eval_cfg(), log=QUIET)["report"]
+    moving = rep["models"]["opa-oracle"]["objects"]["motion"]
+    held = rep["models"]["static"]["objects"]["motion"]
+    assert moving["all"]["n"] > 0 and held["all"]["static_ms"] > 0  # the tiny stacks fall within the clips
+    # The static column is that baseline, on the same objects of the same run: it scores 1 against itself.
+    for a, b in zip(moving["per_step"] + [moving["all"]], held["per_step"] + [held["all"]]):
+        assert a["static_ms"] == pytest.approx(b["ms"]) and a["n"] == b["n"]
+        if b["static_ms"]:
+            assert b["ms_ratio"] == pytest.approx(1.0)
+            assert a["ms_ratio"] == pytest.approx(a["ms"] / a["static_ms"])
+    assert "against static (every box held)" in (tmp_path / "metrics.md").read_text()
+
+
 def test_cli_evaluate_horizon_flag(runs, tiny_labels, tmp_path, capsys):
     rc = main(["evaluate", str(tiny_labels), "--checkpoint", str(runs / "nofactor"), "--baselines", "copy-last",
                "--split", "train", "--start", "0", "--stride", "1", "--horizon", "5",

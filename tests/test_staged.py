@@ -169,10 +169,16 @@ def test_staged_run_switches_to_joint_and_resumes_across_the_switch(tiny_labels,
     assert (tmp_path / "whole" / "cache").is_dir()
 
     # Stopped at the end of stage 1, then resumed: the same weights as the uninterrupted run.
+    _stopped_and_resumed_equals(tiny_labels, segmenter_run, cfg, tmp_path, stopped_in=1)
+
+
+def _stopped_and_resumed_equals(data: Path, seg: Path, cfg: TrainConfig, tmp_path: Path, stopped_in: int) -> None:
+    """A run stopped after 3 steps (in stage ``stopped_in``) and resumed ends with the weights of the
+    uninterrupted run in ``tmp_path / "whole"``."""
     split = tmp_path / "split"
-    train(tiny_labels, split, replace(cfg, max_steps=3), segmenter=segmenter_run, log=QUIET)
-    assert read_json(split / "run.json")["stage"] == 1
-    train(tiny_labels, split, cfg, segmenter=segmenter_run, resume=True, log=QUIET)
+    train(data, split, replace(cfg, max_steps=3), segmenter=seg, log=QUIET)
+    assert read_json(split / "run.json")["stage"] == stopped_in
+    train(data, split, cfg, segmenter=seg, resume=True, log=QUIET)
     a = load_checkpoint(tmp_path / "whole" / "checkpoints" / "last.ckpt").state_dict()
     b = load_checkpoint(split / "checkpoints" / "last.ckpt").state_dict()
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
@@ -213,3 +219,75 @@ def test_resume_without_a_checkpoint_is_a_fresh_run_with_its_segmenter(tiny_labe
     b = load_checkpoint(tmp_path / "resumed" / "checkpoints" / "last.ckpt").state_dict()
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
     assert read_json(tmp_path / "resumed" / "run.json")["segmenter"] == str(segmenter_run.resolve())
+
+
+def test_bounded_cache_holds_whole_videos_trains_on_them_and_goes_on_next_time(tiny_labels, segmenter_run, tmp_path):
+    model = _model(segmenter_run)
+    clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
+    messages: list[str] = []
+    part = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=1), log=messages.append, max_seconds=0.0)
+    index = read_json(part / "index.json")
+    order = [v["split"] for v in index["videos"]]
+    assert order == sorted(order, key=lambda s: s != "val")  # validation first: every stage validates on it
+    # Past the bound it stops at the first training video: partial, said so, and trainable.
+    assert not index["complete"] and index["videos_done"] == order.index("train") + 1
+    assert any("caching bounded" in m for m in messages)
+    assert len(CachedClips(part, "train", clips)) == 1
+    assert len(CachedClips(part, "val", clips)) == order.count("val")
+    # The next build with the same segmenter goes on where it stopped and ends with the whole cache.
+    whole = build_cache(model, tiny_labels, tmp_path / "whole", CacheConfig(every=1), log=QUIET)
+    again = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=1), log=QUIET)
+    assert again == part and read_json(again / "index.json")["complete"]
+    for name in ("frames", "boxes", "feats"):
+        assert np.array_equal(np.load(whole / f"{name}.npy"), np.load(again / f"{name}.npy"))
+    assert len(CachedClips(again, "train", clips)) == order.count("train")
+
+
+@pytest.mark.parametrize("method", ["opa", "opa-oracle"])
+def test_staged_run_goes_dynamics_stage1_joint_and_resumes_across(tiny_labels, segmenter_run, tmp_path, method):
+    cfg = _cfg(f"method={method}", "staged.dynamics_share=0.2", "staged.epochs=1", "staged.epoch_steps=3",
+               "staged.dynamics_batch_size=3", "max_epochs=1", "log_images=0",
+               "model.dynamics.interaction=attention")
+    messages: list[str] = []
+    train(tiny_labels, tmp_path / "whole", cfg, segmenter=segmenter_run, log=messages.append)
+    info = read_json(tmp_path / "whole" / "run.json")
+    assert info["finished"] and info["stage"] == 2
+    assert any(m.startswith("stage 1 (D and G on the cache) from step 3") for m in messages)
+    assert any(m.startswith("stage 2 (joint training) from step 6") for m in messages)
+    stages = dict(_stages(tmp_path / "whole"))
+    assert {stages[s] for s in (0, 1, 2)} == {0.0} and stages[3] == 1.0 and 2.0 in stages.values()
+    # run.json says how the budget went.
+    assert info["budget"]["dynamics"]["steps"] == 3 and info["budget"]["stage1"]["steps"] == 3
+    assert info["budget"]["joint"]["steps"] == info["steps"] - 6 and "seconds" in info["cache"]
+
+    # Stopped at the end of the dynamics stage, then resumed: the weights of the uninterrupted run.
+    _stopped_and_resumed_equals(tiny_labels, segmenter_run, cfg, tmp_path, stopped_in=0)
+
+
+@pytest.mark.parametrize("method,schedule", [("opa-oracle", "staged"), ("opa", "joint")])
+def test_two_context_frames_train_and_evaluate(tiny_labels, segmenter_run, tmp_path, method, schedule):
+    from opa.evaluation.prediction import EvalConfig
+    from opa.evaluation.run import evaluate_run
+    from opa.data.clips import gt_since
+
+    cfg = _cfg(f"method={method}", f"schedule={schedule}", "clips.context=2", "val_clips.context=2",
+               "model.dynamics.velocity=true", "staged.dynamics_share=0.3", "staged.epoch_steps=2",
+               f"max_steps={6 if schedule == 'staged' else 2}", "log_images=0")
+    train(tiny_labels, tmp_path / "run", cfg, segmenter=segmenter_run, log=QUIET)
+    assert read_json(tmp_path / "run" / "run.json")["finished"]
+    clips = ClipConfig(size=64, start=4, stride=1, context=2, horizon=2)
+    rep = evaluate_run(tiny_labels, tmp_path / "run", ["copy-last", "static"], tmp_path / "eval",
+                       EvalConfig(clips=clips, split="train", samples=1, lpips=False), log=QUIET)["report"]
+    assert rep["protocol"]["context"] == 2 and "objects" in rep["models"][method]
+    if method != "opa-oracle":
+        return  # a segmenter trained for two steps finds too little to test the motion with
+    assert rep["models"][method]["objects"]["matched"] > 0
+    # The earlier frame changes the prediction: D reads the motion observed between the two.
+    model = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.ckpt")
+    batch = collate_clips([ClipDataset(tiny_labels, "train", clips, with_gt=True)[0]])
+    frames, gt = batch["frames"], batch["gt"]
+    with torch.no_grad():
+        seen = model.rollout(frames[:, 1], 2, gt, history=frames[:, :1])
+        blind = model.rollout(frames[:, 1], 2, gt_since(gt, 1))
+    assert seen[0]["boxes_in"].equal(blind[0]["boxes_in"])
+    assert not torch.allclose(seen[1]["boxes"], blind[1]["boxes"])

@@ -74,8 +74,8 @@ def test_nan_loss_stops_naming_the_term_and_keeps_the_checkpoint(pretrained, tin
     before = ckpt.read_bytes()
     real = OPA.losses
 
-    def poisoned(self, frames, targets=None, gt=None):
-        terms, outs = real(self, frames, targets, gt)
+    def poisoned(self, frames, targets=None, gt=None, context=1):
+        terms, outs = real(self, frames, targets, gt, context)
         terms["L_con"] = terms["L_con"] * float("nan")
         return terms, outs
 

@@ -184,6 +184,14 @@ def largest_visible(gt: dict[str, torch.Tensor], t: int, n: int) -> torch.Tensor
     return order
 
 
+def gt_since(gt: dict[str, torch.Tensor] | None, t: int) -> dict[str, torch.Tensor] | None:
+    """A batch's ground truth from clip frame ``t`` on (frame t becomes frame 0): what a model that reads
+    one input frame sees of a clip with ``t`` earlier context frames."""
+    if gt is None or t == 0:
+        return gt
+    return {k: v if k in ("ids", "valid") else v[:, t:] for k, v in gt.items()}
+
+
 def collate_clips(items: list[dict[str, Any]]) -> dict[str, Any]:
     """Stack clips into a batch; ground truth padded to the most objects, with ``valid``."""
     batch: dict[str, Any] = {

@@ -31,7 +31,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from opa.config import option
-from opa.data.clips import ClipConfig, ClipDataset, collate_clips
+from opa.data.clips import ClipConfig, ClipDataset, collate_clips, gt_since
 from opa.viz import to_uint8
 
 PSNR_CAP = 100.0
@@ -158,11 +158,16 @@ def match_objects(entity_boxes: torch.Tensor, entity_valid: torch.Tensor, gt_box
 
 def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], context: int, size: int
                   ) -> dict[str, list[list[float]]]:
-    """Per step, the centre errors (pixels) and mask IoUs of the matched objects of a batch."""
+    """Per step, the centre errors (pixels) and mask IoUs of the matched objects of a batch.
+
+    ``static`` holds, for the same objects, the error of holding each box where it was found
+    at the input frame: what D's motion has to beat.
+    """
     from opa.dynamics import cxcywh_to_xyxy
 
     steps = len(outs)
     centre: list[list[float]] = [[] for _ in range(steps)]
+    static: list[list[float]] = [[] for _ in range(steps)]
     iou: list[list[float]] = [[] for _ in range(steps)]
     matched, total, entities = 0, 0, 0
     t0 = context - 1
@@ -182,12 +187,15 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
                 true = gt["boxes"][b, t, o].float()
                 tc = torch.stack([(true[0] + true[2]) / 2, (true[1] + true[3]) / 2])
                 centre[k].append(float(torch.linalg.vector_norm(box[:2] * size - tc)))
+                held = outs[0]["boxes_in"][b, e].float()
+                static[k].append(float(torch.linalg.vector_norm(held[:2] * size - tc)))
                 if "masks" in gt:
                     m = out["M_dyn"][b, e, 0] > 0.5  # G's paste of the entity's mask at its predicted box
                     g = gt["masks"][b, t, o].bool()
                     union = (m | g).sum()
                     iou[k].append(float((m & g).sum() / union) if union > 0 else 0.0)
-    return {"centre": centre, "iou": iou, "matched": [matched], "objects": [total], "entities": [entities]}
+    return {"centre": centre, "static": static, "iou": iou, "matched": [matched], "objects": [total],
+            "entities": [entities]}
 
 
 # ---- the evaluation -----------------------------------------------------------------------
@@ -206,6 +214,22 @@ def _list_summary(values: list[float]) -> dict[str, Any]:
     return {"mean": m, "stderr": se, "n": len(values)}
 
 
+def motion_summary(centre: list[list[float]], static: list[list[float]]) -> dict[str, Any]:
+    """Per step and over all steps: the mean and mean square of the centre errors (px) of a model's
+    matched objects, the same for holding their boxes still, and the ratio of the mean squares
+    (below 1: D's motion is worth more than not moving)."""
+    def one(c: list[float], s: list[float]) -> dict[str, Any]:
+        if not c:
+            return {"n": 0, "mean": None, "ms": None, "static_mean": None, "static_ms": None, "ms_ratio": None}
+        ct, st = torch.tensor(c, dtype=torch.float64), torch.tensor(s, dtype=torch.float64)
+        ms, sms = float((ct ** 2).mean()), float((st ** 2).mean())
+        return {"n": len(c), "mean": float(ct.mean()), "ms": ms, "static_mean": float(st.mean()),
+                "static_ms": sms, "ms_ratio": ms / sms if sms > 0 else None}
+
+    return {"per_step": [one(c, s) for c, s in zip(centre, static)],
+            "all": one([x for c in centre for x in c], [x for s in static for x in s])}
+
+
 
 @torch.no_grad()
 def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None = None,
@@ -222,8 +246,6 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
 
     cfg = cfg or EvalConfig()
     clips = cfg.clips
-    if clips.context != 1:
-        raise ValueError(f"clips.context is {clips.context}: the models predict from one input frame (context 1)")
     for name, model in models.items():
         size = getattr(model, "image_size", None)
         if size is not None and size != clips.size:
@@ -243,7 +265,7 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
         context, truth = frames[:, clips.context - 1], frames[:, clips.context:]
         steps = truth.shape[1]
         need = min(max(0, cfg.samples - len(draw["truth"])), frames.shape[0])
-        draw["truth"].extend(np.stack([to_uint8(f) for f in clip]) for clip in frames[:need])
+        draw["truth"].extend(np.stack([to_uint8(f) for f in clip]) for clip in frames[:need, clips.context - 1:])
         for name, model in models.items():
             needs = getattr(model, "needs_gt", False)
             wants_masks = getattr(model, "oracle", False) or getattr(model, "needs_masks", False)
@@ -251,8 +273,14 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 raise ValueError(f"{name} needs ground truth ({'boxes and masks' if wants_masks else 'boxes'}), "
                                  f"and the {cfg.split} clips of {root} have none")
             # Ceilings (opa.evaluation.ceilings) read the true future; no model ever does.
-            seen = {**gt, "future": truth} if getattr(model, "needs_future", False) and gt is not None else gt
-            outs = model.rollout(context, steps, seen)
+            # A model that reads earlier context frames gets them and the whole clip's truth; the others
+            # see the clip from the input frame on.
+            c0 = clips.context - 1
+            history = c0 and getattr(model, "takes_history", False)
+            seen = gt if history else gt_since(gt, c0)
+            seen = {**seen, "future": truth} if getattr(model, "needs_future", False) and seen is not None else seen
+            outs = (model.rollout(context, steps, seen, history=frames[:, :c0]) if history
+                    else model.rollout(context, steps, seen))
             pred = torch.stack([o["I_hat"] for o in outs], 1).float().clamp(0, 1)
             v = values[name]
             v["mse"].append(mse_per_step(pred, truth))
@@ -263,9 +291,10 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
             if gt is not None and "boxes_in" in outs[0]:
                 errs = object_errors(outs, gt, clips.context, frames.shape[-1])
                 acc = objects.setdefault(name, {"centre": [[] for _ in range(steps)],
+                                                "static": [[] for _ in range(steps)],
                                                 "iou": [[] for _ in range(steps)], "matched": [], "objects": [],
                                                 "entities": []})
-                for key in ("centre", "iou"):
+                for key in ("centre", "static", "iou"):
                     for k in range(steps):
                         acc[key][k].extend(errs[key][k])
                 acc["matched"] += errs["matched"]
@@ -300,6 +329,7 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 # Valid entities at the input frame; those matching no object are false (background, parts).
                 "entities": sum(o["entities"]), "false_entities": sum(o["entities"]) - sum(o["matched"]),
                 "centre_error_px": [_list_summary(c) for c in o["centre"]],
+                "motion": motion_summary(o["centre"], o["static"]),
                 "mask_iou": [_list_summary(c) for c in o["iou"]],
             }
         report["models"][name] = entry
@@ -348,6 +378,18 @@ def metric_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
+def motion_line(motion: dict[str, Any]) -> str:
+    """One line of :func:`motion_summary`: the model's mean squared centre error per step beside ``static``'s."""
+    steps = motion["per_step"]
+    ms = ", ".join(fmt(s["ms"], 1) for s in steps)
+    sms = ", ".join(fmt(s["static_ms"], 1) for s in steps)
+    ratio = ", ".join(fmt(s["ms_ratio"], 3) for s in steps)
+    a = motion["all"]
+    return (f"mean squared centre error (px^2) per step {ms} against static (every box held) {sms}: "
+            f"ratio {ratio}, all steps {fmt(a['ms_ratio'], 3)} (mean error {fmt(a['mean'], 2)} vs static "
+            f"{fmt(a['static_mean'], 2)} px, {a['n']} object-steps)")
+
+
 def format_table(report: dict[str, Any], markdown: bool = True) -> str:
     """One table like the paper's Table I: a row per model, mean +- standard error per step and overall."""
     models = report["models"]
@@ -372,4 +414,6 @@ def format_table(report: dict[str, Any], markdown: bool = True) -> str:
             false = f", {o['false_entities']} of {o['entities']} entities false" if "entities" in o else ""
             lines.append(f"- {n}: {o['matched']}/{o['objects']} objects matched{false}; centre error {ce}; "
                          f"mask IoU {iou}")
+            if "motion" in o:
+                lines.append("  " + motion_line(o["motion"]))
     return "\n".join(lines)

@@ -21,6 +21,14 @@ Layout of ``RUN/cache/<key>/``::
 and the cache's own settings, so a changed segmenter (stage 2 trains it) is
 never read from a stale cache. An interrupted build resumes at the first
 video not yet written.
+
+Videos are cached validation split first, then training videos in an order fixed by
+their names' hashes (a spread over the set, the same in every run). A build bounded in
+time (``max_seconds``, from ``staged.cache.max_share``) stops after the video that
+crosses the bound: the cache is then partial (``complete`` false, ``videos_done`` in
+its index), the cached stages train on the videos it holds, and the next build with
+the same key goes on where it stopped. So as the data grows, caching takes a bounded
+share of a run's budget, not all of it.
 """
 from __future__ import annotations
 
@@ -55,6 +63,9 @@ class CacheConfig:
                                      "of k); unset: the largest k the training and validation clips allow")
     batch_size: int = option(16, "frames per segmenter pass while caching")
     splits: tuple[str, ...] = option(("train", "val"), "splits cached (stage 1 trains on the first, validates on the second)")
+    max_share: float | None = option(
+        None, "caching stops after this share of max_minutes (at the end of a video), and the cached stages train "
+        "on the videos cached by then; a later run with the same segmenter goes on caching. Unset: cache all")
     bf16: bool | Literal["auto"] = option(
         False, "run the segmenter under bfloat16 autocast while caching: about 2.5 x faster on a CPU with bf16 "
         "units (bench/segmenter.py), slower on one without; auto: where the machine has them. The cached arrays "
@@ -78,6 +89,16 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig) -> str:
 
 def _frames_of(rec: store.VideoRecord, every: int) -> list[int]:
     return list(range(0, rec.num_frames, every))
+
+
+def cache_order(videos: list[store.VideoRecord], splits: tuple[str, ...]) -> list[store.VideoRecord]:
+    """The order videos are cached in: validation first (every cached stage validates on all of it), then the
+    rest split by split, each in the order of its names' hashes, so that a partial cache spreads over the set."""
+    def rank(rec: store.VideoRecord) -> tuple[int, int, str]:
+        first = 0 if rec.split == "val" else 1 + splits.index(rec.split)
+        return first, int(hashlib.sha1(rec.name.encode()).hexdigest()[:8], 16), rec.name
+
+    return sorted(videos, key=rank)
 
 
 @torch.no_grad()
@@ -104,12 +125,13 @@ def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | Non
     return out
 
 
-def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig, log: Callable[[str], None] = print
-                ) -> Path:
+def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig, log: Callable[[str], None] = print,
+                max_seconds: float | None = None) -> Path:
     """Run the segmenter (eval mode) over the cached frames of ``cfg.splits``; returns the cache folder.
 
     A complete cache with the same key is reused as it is; caches of other keys in
     ``run/cache`` are removed (they belong to a segmenter that no longer exists).
+    ``max_seconds`` bounds this build: past it, the cache is left partial (see the module's doc).
     """
     root = Path(root)
     if not cfg.every or cfg.every < 1:
@@ -128,7 +150,7 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
                 log(f"{stale}: a cache of another segmenter or dataset, removed")
                 shutil.rmtree(stale)
     folder.mkdir(parents=True, exist_ok=True)
-    videos = [rec for split in cfg.splits for rec in st.videos(split)]
+    videos = cache_order([rec for split in cfg.splits for rec in st.videos(split)], tuple(cfg.splits))
     if not videos:
         raise ValueError(f"{root}: no videos in splits {', '.join(cfg.splits)} to cache")
     size, patch = model.image_size, model.cfg.dynamics.patch_size
@@ -178,12 +200,25 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
                 for a in arrays.values():
                     a.flush()
                 atomic_write_json(progress_path, {"videos_done": vi + 1})
+                done = vi + 1
+                # Past the bound, stop once the first split (the one trained on) has a video.
+                trained_on = any(v.split == cfg.splits[0] for v in videos[:done])
+                if (max_seconds is not None and time.perf_counter() - start >= max_seconds and done < len(videos)
+                        and trained_on):
+                    break
     finally:
         model.train(was_training)
     index["seconds"] = round(time.perf_counter() - start, 1)
-    index["complete"] = True
+    index["complete"] = done == len(videos)
+    index["videos_done"] = done
     atomic_write_json(folder / "index.json", index)
-    log(f"{folder}: {row} frames of {len(videos)} videos cached in {index['seconds']:.0f} s")
+    if index["complete"]:
+        log(f"{folder}: {row} frames of {len(videos)} videos cached in {index['seconds']:.0f} s")
+    else:
+        frames_done = sum(len(v["frames"]) for v in index["videos"][:done])
+        log(f"{folder}: caching bounded at {max_seconds:.0f} s: {frames_done} of {row} frames ({done} of "
+            f"{len(videos)} videos) cached in {index['seconds']:.0f} s; the cached stages train on those, and the "
+            f"next run with this segmenter goes on caching")
     return folder
 
 
@@ -192,21 +227,25 @@ class CachedClips(Dataset):
 
     Starts and clip frames follow ``cfg`` as :class:`opa.data.clips.ClipDataset`'s do, restricted to
     the cached frames; random starts are drawn from (seed, epoch, index) in the same way.
+    ``frames=False`` leaves the frames out (the dynamics stage reads only the objects).
     """
 
-    def __init__(self, folder: str | Path, split: str, cfg: ClipConfig, seed: int = 0):
+    def __init__(self, folder: str | Path, split: str, cfg: ClipConfig, seed: int = 0, frames: bool = True):
         folder = Path(folder)
         index = read_json(folder / "index.json")
-        if not index.get("complete"):
-            raise ValueError(f"{folder}: an incomplete cache")
+        done = len(index["videos"]) if index.get("complete") else index.get("videos_done", 0)
+        if not done:
+            raise ValueError(f"{folder}: an incomplete cache (no video cached yet)")
         every = index["every"]
         if cfg.stride % every or (cfg.starts == "fixed" and cfg.start % every):
             raise ValueError(f"clips with start {cfg.start} and stride {cfg.stride} need frames the cache "
                              f"skips (it holds every {every}th frame); set staged.cache.every to a divisor")
         self.cfg, self.seed, self.epoch = cfg, seed, 0
-        self.arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS}
+        self.arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS
+                       if frames or name != "frames"}
         self.items: list[tuple[str, int, list[int]]] = []
-        for v in index["videos"]:
+        # In the dataset's (name) order, as ClipDataset lists them, whatever order they were cached in.
+        for v in sorted(index["videos"][:done], key=lambda v: v["name"]):
             if v["split"] != split:
                 continue
             n = v["frames"][-1] + 1
@@ -228,9 +267,11 @@ class CachedClips(Dataset):
         start = draw_start(starts, self.seed, self.epoch, i)
         rows = [row + f // self.every for f in clip_indices(start, self.cfg)]
         a = {k: torch.from_numpy(np.ascontiguousarray(v[rows])) for k, v in self.arrays.items()}
-        return {"frames": a["frames"].permute(0, 3, 1, 2).float().div_(255.0), "video": name,
-                "indices": torch.tensor(clip_indices(start, self.cfg)), "boxes": a["boxes"], "scores": a["scores"],
-                "count": a["count"].long(), "masks": a["masks"], "feats": a["feats"]}
+        item = {"video": name, "indices": torch.tensor(clip_indices(start, self.cfg)), "boxes": a["boxes"],
+                "scores": a["scores"], "count": a["count"].long(), "masks": a["masks"], "feats": a["feats"]}
+        if "frames" in a:
+            item["frames"] = a["frames"].permute(0, 3, 1, 2).float().div_(255.0)
+        return item
 
 
 def find_objects(model: OPA, clips: torch.Tensor) -> FrameObjects:

@@ -20,7 +20,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from opa import config as config_lib
 from opa.checkpoint import load_checkpoint, load_segmenter_weights, read_torch_file  # noqa: F401 (re-exported)
-from opa.data.clips import ClipDataset, collate_clips
+from opa.data.clips import ClipDataset, collate_clips, gt_since
 from opa.evaluation.prediction import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
 from opa.model import OPA
@@ -63,11 +63,13 @@ class EpochSampler(Sampler[int]):
 class OPAModule(L.LightningModule):
     """Lightning's view of a model: the loss of a step, validation, optimiser, and the staged schedule.
 
-    Under ``schedule: staged`` the run starts in stage 1 (``stage == 1``): batches come from
-    the detection cache and only D and G learn (:meth:`OPA.cached_losses`). At the first
-    epoch boundary past stage 1's budget it moves to stage 2, the paper's joint step on
-    real clips (:meth:`OPA.losses`). Both stages share one trainer, so steps, logs,
-    checkpoints and ``--resume`` run across the switch; the stage is saved in checkpoints.
+    Under ``schedule: staged`` the run starts on the detection cache: in the dynamics stage
+    (``stage == 0``, when ``staged.dynamics_share`` > 0) D alone learns L_con along cached
+    clips (:meth:`OPA.dynamics_losses`), then in stage 1 D and G learn from rendered frames
+    (:meth:`OPA.cached_losses`). At the first epoch boundary past a stage's budget the run
+    moves on, at last to stage 2, the paper's joint step on real clips (:meth:`OPA.losses`).
+    All stages share one trainer, so steps, logs, checkpoints and ``--resume`` run across
+    the switches; the stage is saved in checkpoints.
     """
 
     def __init__(self, cfg: TrainConfig, load_init: bool = True):
@@ -76,43 +78,79 @@ class OPAModule(L.LightningModule):
         self.save_hyperparameters({"config": config_lib.to_dict(cfg)})
         self.model = build_model(cfg, load_init)
         self.image_dir: Path | None = None
-        self.stage = 1 if is_staged(cfg) else 2
-        self.stage2_epoch: int | None = None if self.stage == 1 else 0  # the epoch stage 2 began
-        # (train, val) loaders per stage, set by train(); stage 1's read the cache.
+        self.stage = first_stage(cfg)
+        self.stage1_epoch: int | None = 0 if self.stage == 1 else None  # the epoch stage 1 began
+        self.stage2_epoch: int | None = None if self.stage < 2 else 0  # the epoch stage 2 began
+        # Where each stage began: step and training seconds, for run.json's account of the budget.
+        self.stage_starts: dict[int, dict[str, float]] = {}
+        # (train, val) loaders per stage, set by train(); stages 0 and 1 read the cache.
         self.loaders: dict[int, tuple[DataLoader, DataLoader | None]] = {}
-        self.stage1_seconds: float | None = None  # stage 1's training-time budget, when max_minutes is set
+        # Training seconds at which stages 0 and 1 end, when max_minutes is set.
+        self.stage_ends: dict[int, float] = {}
         self.log_fn: Any = print
         self._val: dict[str, list[torch.Tensor]] = {}
         self._val_pics: list[np.ndarray] = []
 
     # ---- the schedule ------------------------------------------------------------------
 
-    def _stage1_over(self) -> bool:
-        """Stage 1's budget is spent: its share of the wall time, of the steps, or its epochs."""
-        cfg = self.cfg
+    def _elapsed(self) -> float | None:
         timer = next((c for c in self.trainer.callbacks if isinstance(c, L.pytorch.callbacks.Timer)), None)
-        if self.stage1_seconds is not None and timer is not None:
-            return timer.time_elapsed("train") >= self.stage1_seconds
+        return timer.time_elapsed("train") if timer is not None else None
+
+    def _stage_over(self, stage: int) -> bool:
+        """Cached stage ``stage``'s budget is spent: its share of the wall time, of the steps, or its epochs."""
+        cfg = self.cfg
+        elapsed = self._elapsed()
+        if stage in self.stage_ends and elapsed is not None:
+            return elapsed >= self.stage_ends[stage]
         if cfg.max_steps > 0:
-            return self.global_step >= cfg.staged.share * cfg.max_steps
-        return self.current_epoch >= cfg.staged.epochs
+            return self.global_step >= (cfg.staged.dynamics_share if stage == 0 else cfg.staged.share) * cfg.max_steps
+        began = 0 if stage == 0 else (self.stage1_epoch or 0)
+        return self.current_epoch - began >= cfg.staged.epochs
+
+    def _mark_stage(self) -> None:
+        self.stage_starts.setdefault(self.stage, {"step": self.global_step, "seconds": self._elapsed() or 0.0})
 
     def train_dataloader(self) -> DataLoader:
         # Lightning asks for it at every epoch (reload_dataloaders_every_n_epochs=1): the stage switch point.
-        if self.stage == 1 and self._stage1_over():
-            self.stage, self.stage2_epoch = 2, self.current_epoch
-            self.log_fn(f"stage 2 (joint training) from step {self.global_step}, epoch {self.current_epoch}")
+        self._mark_stage()
+        while self.stage < 2 and self._stage_over(self.stage):
+            self.stage += 1
+            if self.stage == 1:
+                self.stage1_epoch = self.current_epoch
+                what = "stage 1 (D and G on the cache)"
+            else:
+                self.stage2_epoch = self.current_epoch
+                what = "stage 2 (joint training)"
+            self.log_fn(f"{what} from step {self.global_step}, epoch {self.current_epoch}")
+            self._mark_stage()
         return self.loaders[self.stage][0]
+
+    def budget(self, total_steps: int) -> dict[str, dict[str, float]]:
+        """How the run's training went, per stage: steps and seconds (this session's, after any resume)."""
+        names = {0: "dynamics", 1: "stage1", 2: "joint"}
+        starts = sorted(self.stage_starts.items())
+        end = {"step": total_steps, "seconds": self._elapsed() or 0.0}
+        out = {}
+        for i, (stage, at) in enumerate(starts):
+            nxt = starts[i + 1][1] if i + 1 < len(starts) else end
+            out[names[stage]] = {"steps": int(nxt["step"] - at["step"]),
+                                 "seconds": round(nxt["seconds"] - at["seconds"], 1)}
+        return out
 
     def val_dataloader(self) -> DataLoader | list:
         return self.loaders[self.stage][1] or []
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        checkpoint["opa_stage"] = {"stage": self.stage, "stage2_epoch": self.stage2_epoch}
+        checkpoint["opa_stage"] = {"stage": self.stage, "stage1_epoch": self.stage1_epoch,
+                                   "stage2_epoch": self.stage2_epoch, "starts": self.stage_starts}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         state = checkpoint.get("opa_stage", {"stage": 2, "stage2_epoch": 0})
         self.stage, self.stage2_epoch = state["stage"], state["stage2_epoch"]
+        # Checkpoints from before the dynamics stage: stage 1 began at epoch 0.
+        self.stage1_epoch = state.get("stage1_epoch", 0 if self.stage >= 1 else None)
+        self.stage_starts = {int(k): v for k, v in state.get("starts", {}).items()}
 
     def on_train_epoch_start(self) -> None:
         # Mask R-CNN samples anchors and RoIs from the global RNG; seeding it from
@@ -127,17 +165,20 @@ class OPAModule(L.LightningModule):
     # ---- steps ---------------------------------------------------------------------------
 
     def training_step(self, batch, batch_idx):
-        if "feats" in batch:  # stage 1: the cache's objects
-            terms, _ = self.model.cached_losses(batch["frames"], frame_objects(batch))
+        context = self.cfg.clips.context
+        if "frames" not in batch:  # the dynamics stage: the cache's objects, no frames
+            terms = self.model.dynamics_losses(frame_objects(batch), context)
+        elif "feats" in batch:  # stage 1: the cache's objects
+            terms, _ = self.model.cached_losses(batch["frames"], frame_objects(batch), context)
         else:
-            terms, _ = self.model.losses(batch["frames"], batch.get("targets"), batch.get("gt"))
+            terms, _ = self.model.losses(batch["frames"], batch.get("targets"), batch.get("gt"), context)
         bad = [k for k, v in terms.items() if not torch.isfinite(v)]
         if bad:
             # Stop before the optimiser step: the last checkpoint stays the last good one.
             raise FloatingPointError(
                 f"non-finite loss at step {self.global_step}: {', '.join(bad)} "
                 f"({', '.join(f'{k}={float(terms[k]):.4g}' for k in bad)}); the last checkpoint is kept")
-        bs = batch["frames"].shape[0]
+        bs = len(batch["video"])
         for k, v in terms.items():
             self.log(f"train/{k}", v, prog_bar=k in ("L", "L_pred"), batch_size=bs, sync_dist=False)
         self.log("train/stage", float(self.stage), batch_size=bs)
@@ -149,23 +190,32 @@ class OPAModule(L.LightningModule):
 
     def validation_step(self, batch, batch_idx):
         frames = batch["frames"]
-        steps = frames.shape[1] - 1
+        context = self.cfg.val_clips.context
+        c0 = context - 1
+        steps = frames.shape[1] - context
         # In float32 as `opa evaluate` runs, whatever the training precision: val/mse picks best.ckpt.
         with torch.autocast(frames.device.type, enabled=False):
             if "feats" in batch:
-                outs = self.model.cached_rollout(frames[:, 0], frame_objects(batch), steps)
+                objects = frame_objects(batch)
+                outs = self.model.cached_rollout(frames[:, c0], objects, steps, context)
+                # D's boxes against the cached targets, and holding them still: whether D's motion helps.
+                dyn = self.model.dynamics_losses(objects, context)
+                for k in ("L_con_box", "L_con_box_static"):
+                    self._val.setdefault(k, []).append(dyn[k].detach().reshape(1))
+            elif c0 and getattr(self.model, "takes_history", False):
+                outs = self.model.rollout(frames[:, c0], steps, batch.get("gt"), history=frames[:, :c0])
             else:
-                outs = self.model.rollout(frames[:, 0], steps, batch.get("gt"))
+                outs = self.model.rollout(frames[:, c0], steps, gt_since(batch.get("gt"), c0))
         pred = torch.stack([o["I_hat"] for o in outs], 1).float()
-        truth = frames[:, 1:]
+        truth = frames[:, context:]
         mse = mse_per_step(pred, truth)
-        copy = mse_per_step(copy_last(frames[:, 0], steps), truth)
+        copy = mse_per_step(copy_last(frames[:, c0], steps), truth)
         self._val["mse"].append(mse.detach())
         self._val["copy"].append(copy.detach())
         need = self.cfg.log_images - len(self._val_pics)
         for b in range(min(need, frames.shape[0])):
-            row_truth = [frames[b, t] for t in range(frames.shape[1])]
-            row_pred = [frames[b, 0]] + [pred[b, t] for t in range(steps)]
+            row_truth = [frames[b, t] for t in range(c0, frames.shape[1])]
+            row_pred = [frames[b, c0]] + [pred[b, t] for t in range(steps)]
             self._val_pics.append(grid([[to_uint8(x) for x in row_truth], [to_uint8(x) for x in row_pred]]))
 
     def on_validation_epoch_end(self) -> None:
@@ -174,6 +224,9 @@ class OPAModule(L.LightningModule):
         mse = self.all_gather(torch.cat(self._val["mse"])).reshape(-1, self._val["mse"][0].shape[1])
         copy = self.all_gather(torch.cat(self._val["copy"])).reshape(-1, self._val["copy"][0].shape[1])
         self.log("val/mse", mse.mean(), prog_bar=True, rank_zero_only=True)
+        for k in ("L_con_box", "L_con_box_static"):
+            if self._val.get(k):
+                self.log(f"val/{k}", torch.cat(self._val[k]).mean(), rank_zero_only=True)
         self.log("val/mse_copy_last", copy.mean(), rank_zero_only=True)
         for k in range(mse.shape[1]):
             self.log(f"val/mse_step{k + 1}", mse[:, k].mean(), rank_zero_only=True)
@@ -211,8 +264,15 @@ class OPAModule(L.LightningModule):
 
 
 def is_staged(cfg: TrainConfig) -> bool:
-    """Whether the run has a stage 1: the staged schedule, a model with a segmenter, and a share for it."""
+    """Whether the run has cached stages: the staged schedule, a model with a segmenter, and a share for them."""
     return cfg.schedule == "staged" and uses_segmenter(cfg) and cfg.staged.share > 0
+
+
+def first_stage(cfg: TrainConfig) -> int:
+    """0: the dynamics stage, 1: D and G on the cache, 2: joint training."""
+    if not is_staged(cfg):
+        return 2
+    return 0 if cfg.staged.dynamics_share > 0 else 1
 
 
 def cache_every(cfg: TrainConfig) -> int:
@@ -294,13 +354,18 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     module.loaders[2] = (train_loader, val_loader)
 
     max_seconds = cfg.max_minutes * 60 if cfg.max_minutes else None
-    if resuming and module.stage == 1 and _saved_stage(last) == 2:
-        module.stage = 2  # past stage 1 already: its cache is neither built nor read
-    if module.stage == 1:
+    if resuming and module.stage < 2 and _saved_stage(last) == 2:
+        module.stage = 2  # past the cached stages already: the cache is neither built nor read
+    if module.stage < 2:
         assert isinstance(module.model, OPA)
-        cache = build_cache(module.model, root, out, replace(cfg.staged.cache, every=cache_every(cfg)), log=log)
-        cache_seconds = float(read_json(cache / "index.json")["seconds"])
-        run_info["cache"] = {"folder": str(cache), "seconds": cache_seconds}
+        bound = (cfg.staged.cache.max_share * max_seconds
+                 if cfg.staged.cache.max_share is not None and max_seconds is not None else None)
+        cache = build_cache(module.model, root, out, replace(cfg.staged.cache, every=cache_every(cfg)), log=log,
+                            max_seconds=bound)
+        index = read_json(cache / "index.json")
+        cache_seconds = float(index["seconds"])
+        run_info["cache"] = {"folder": str(cache), "seconds": cache_seconds, "complete": bool(index["complete"]),
+                             "videos": index.get("videos_done", len(index["videos"])), "of": len(index["videos"])}
         atomic_write_json(out / "run.json", run_info)
         cached_train = CachedClips(cache, "train", cfg.clips, seed=cfg.seed)
         cached_val = CachedClips(cache, "val", cfg.val_clips)
@@ -312,10 +377,25 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
                        sampler=EpochSampler(cached_train, cfg.seed, cfg.staged.epoch_steps * batch),
                        generator=torch.Generator().manual_seed(cfg.seed)),
             DataLoader(cached_val, batch_size=batch, num_workers=cfg.num_workers) if len(cached_val) else None)
+        if cfg.staged.dynamics_share > 0:
+            # Only the objects: D's stage renders no frame, so none is read.
+            dyn = CachedClips(cache, "train", replace(cfg.clips, horizon=cfg.staged.dynamics_horizon),
+                              seed=cfg.seed, frames=False)
+            if len(dyn) == 0:
+                raise ValueError(f"{cache}: no cached training clips of horizon {cfg.staged.dynamics_horizon} "
+                                 f"for the dynamics stage; lower staged.dynamics_horizon")
+            dbatch = cfg.staged.dynamics_batch_size
+            module.loaders[0] = (
+                DataLoader(dyn, batch_size=dbatch, num_workers=cfg.num_workers,
+                           sampler=EpochSampler(dyn, cfg.seed, cfg.staged.epoch_steps * dbatch),
+                           generator=torch.Generator().manual_seed(cfg.seed)),
+                module.loaders[1][1])
         if max_seconds is not None:
-            # The cache was built in stage 1's time: the budget is wall time, all of it.
-            module.stage1_seconds = cfg.staged.share * max_seconds - cache_seconds
-            max_seconds -= cache_seconds
+            # The cache was built in the cached stages' time: the budget is wall time, all of it.
+            train_seconds = max_seconds - cache_seconds
+            module.stage_ends = {0: cfg.staged.dynamics_share * train_seconds,
+                                 1: cfg.staged.share * max_seconds - cache_seconds}
+            max_seconds = train_seconds
 
     # last.ckpt after every epoch (monitoring the step count, which always grows), and
     # best.ckpt by val MSE when there is a val split.
@@ -332,7 +412,7 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         loggers.append(L.pytorch.loggers.TensorBoardLogger(out, name="tensorboard"))
     except ModuleNotFoundError:
         log("tensorboard is not installed: logging to CSV only")
-    staged = module.stage == 1 or (resuming and is_staged(cfg))
+    staged = module.stage < 2 or (resuming and is_staged(cfg))
     trainer = L.Trainer(
         # Stage 2 counts its own epochs (on_train_epoch_end); stage 1 is bounded by its budget.
         max_epochs=-1 if staged else cfg.max_epochs, max_steps=cfg.max_steps,
@@ -353,7 +433,11 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     if trainer.is_global_zero:
         atomic_write_json(out / "run.json", {**run_info, "finished": True, "metrics": metrics,
                                              "steps": int(trainer.global_step), "stage": module.stage,
-                                             "stage2_epoch": module.stage2_epoch})
+                                             "stage2_epoch": module.stage2_epoch,
+                                             "budget": module.budget(int(trainer.global_step))})
+        log(f"{out}: {int(trainer.global_step)} steps; " + ", ".join(
+            f"{k} {v['steps']} steps in {v['seconds']:.0f} s" for k, v in module.budget(int(trainer.global_step)).items())
+            + (f"; caching {run_info['cache']['seconds']:.0f} s" if "cache" in run_info else ""))
     return {"metrics": metrics, "checkpoint": str(last), "out": str(out)}
 
 

@@ -1,0 +1,163 @@
+"""The relational D (entities see each other) and the dynamics stage (D alone on the detection cache)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from opa import config as config_lib
+from opa.dynamics import Dynamics, DynamicsConfig
+from opa.model import OPA, FrameObjects
+from opa.training.train import TrainConfig
+
+TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+QUIET = lambda m: None  # noqa: E731
+
+
+def _cfg(*overrides: str) -> TrainConfig:
+    return config_lib.load(TrainConfig, TINY, list(overrides))
+
+
+def _entities(b: int = 2, n: int = 4, c: int = 8, p: int = 14):
+    g = torch.Generator().manual_seed(0)
+    boxes = torch.cat([0.2 + 0.6 * torch.rand(b, n, 2, generator=g), 0.1 + 0.1 * torch.rand(b, n, 2, generator=g)], -1)
+    return boxes, torch.randn(b, n, c, p, p, generator=g), torch.rand(b, n, p, p, generator=g)
+
+
+def _moving_d(interaction: str) -> Dynamics:
+    torch.manual_seed(0)
+    d = Dynamics(DynamicsConfig(feature_channels=8, patch_size=14, latent=16, hidden=16, layers=1, width=16,
+                                interaction=interaction))
+    torch.nn.init.normal_(d.to_box.weight, std=0.5)  # a trained D moves boxes; an untrained one holds them
+    return d.eval()
+
+
+@pytest.mark.parametrize("interaction", ["attention", "graph"])
+def test_relational_d_moves_an_entity_by_where_the_others_are(interaction):
+    boxes, feats, masks = _entities()
+    valid = torch.tensor([[True, True, True, False], [True, True, False, False]])
+    d = _moving_d(interaction)
+    with torch.no_grad():
+        before = d(boxes, feats, masks, valid)[0]
+        moved = boxes.clone()
+        moved[:, 1, :2] += 0.1  # another valid entity moves
+        after = d(moved, feats, masks, valid)[0]
+        hidden = boxes.clone()
+        hidden[:, 3, :2] += 0.1  # an invalid one: no one may see it
+        unseen = d(hidden, feats, masks, valid)[0]
+    assert (after[:, 0] - before[:, 0]).abs().max() > 1e-4
+    assert torch.allclose(unseen[:, :3], before[:, :3], atol=1e-6)
+    # An entity alone in its image gets no message: it moves as it would with the others masked out.
+    alone = torch.tensor([[True, False, False, False]] * 2)
+    with torch.no_grad():
+        a = d(boxes, feats, masks, alone)[0][:, 0]
+        far = boxes.clone()
+        far[:, 1:, :2] = 0.9
+        b = d(far, feats, masks, alone)[0][:, 0]
+    assert torch.allclose(a, b, atol=1e-6) and torch.isfinite(a).all()
+
+
+def test_the_papers_d_keeps_entities_independent():
+    boxes, feats, masks = _entities()
+    valid = torch.ones(2, 4, dtype=torch.bool)
+    d = _moving_d("none")
+    moved = boxes.clone()
+    moved[:, 1, :2] += 0.1
+    with torch.no_grad():
+        assert torch.allclose(d(boxes, feats, masks, valid)[0][:, 0], d(moved, feats, masks, valid)[0][:, 0])
+
+
+def test_slim_patch_path_keeps_the_authors_layout_by_default():
+    # reduce 0 is the authors' conv stack: checkpoints written before the option load unchanged.
+    d = Dynamics(DynamicsConfig())
+    assert d.encoder.net[0].in_channels == 257 and d.encoder.net[0].out_channels == 128
+    slim = Dynamics(DynamicsConfig(width=32, reduce=32))
+    assert slim.encoder.net[0].kernel_size == (1, 1) and slim.decoder.net[-1].out_channels == 257
+    n = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert n(slim) < n(d) / 5
+    boxes, feats, masks = _entities(c=256, p=14)
+    out = slim(boxes, feats, masks)  # an untrained D holds every box and patch
+    assert torch.equal(out[0], boxes) and torch.allclose(out[1], feats)
+
+
+def _falling_objects(b: int = 4, t: int = 4, d: int = 3, c: int = 256, p: int = 14, size: int = 64) -> FrameObjects:
+    """Cached objects of clips whose every object falls 4 px a frame, features marking each object."""
+    g = torch.Generator().manual_seed(1)
+    x0 = 8 + 40 * torch.rand(b, 1, d, 1, generator=g)
+    y0 = 4 + 20 * torch.rand(b, 1, d, 1, generator=g)
+    y = y0 + 4.0 * torch.arange(t).view(1, t, 1, 1)
+    boxes = torch.cat([x0.expand(b, t, d, 1), y, (x0 + 10).expand(b, t, d, 1), y + 10], -1)
+    feats = torch.randn(b, 1, d, c, p, p, generator=g).expand(b, t, d, c, p, p).half()
+    return FrameObjects(boxes=boxes, scores=torch.ones(b, t, d), masks=torch.ones(b, t, d, p, p) * 0.9,
+                        feats=feats, count=torch.full((b, t), d))
+
+
+def test_dynamics_stage_learns_motion_from_the_cache_alone():
+    cfg = _cfg("model.dynamics.interaction=attention", "model.dynamics.reduce=32", "model.dynamics.width=32",
+               "model.loss.con_box=100")
+    torch.manual_seed(0)
+    model = OPA(cfg.model, load_init=False)
+    objects = _falling_objects(size=model.image_size)
+    opt = torch.optim.Adam(model.dynamics.parameters(), lr=3e-3)
+    for _ in range(150):
+        terms = model.dynamics_losses(objects)
+        opt.zero_grad()
+        terms["L"].backward()
+        opt.step()
+    # G and the segmenter take no part: no frame is rendered.
+    assert all(p.grad is None for p in [*model.generator.parameters(), *model.segmenter.parameters()])
+    assert float(terms["L_con_box_static"]) > 0
+    assert terms["L_con_box"].item() < 0.2 * terms["L_con_box_static"].item()
+
+
+def test_dynamics_share_beyond_the_cached_share_is_refused():
+    with pytest.raises(ValueError, match="dynamics_share"):
+        _cfg("staged.share=0.3", "staged.dynamics_share=0.5")
+
+
+def test_context_frames_start_each_entity_with_its_observed_motion():
+    from opa.model import Entities
+
+    model = OPA(_cfg("model.velocity_gate=0.1").model, load_init=False)
+    n = 3
+    boxes = torch.tensor([[[0.3, 0.3, 0.1, 0.1], [0.6, 0.4, 0.1, 0.1], [0.5, 0.8, 0.1, 0.1]]])
+    motion = torch.tensor([[[0.0, 0.05], [0.02, 0.0], [0.0, 0.3]]])  # the last too far to be the same object
+
+    def ents(b: torch.Tensor) -> Entities:
+        return Entities(b, torch.zeros(1, n, 4, 14, 14), torch.zeros(1, n, 14, 14), torch.ones(1, n, dtype=torch.bool),
+                        torch.ones(1, n))
+
+    earlier = boxes.clone()
+    earlier[..., :2] -= motion
+    # The segmenter's entities: associated by centroid in any order, gated.
+    shuffled = ents(earlier[:, [2, 0, 1]])
+    v = model.observe_velocity(ents(boxes), shuffled).velocity
+    assert torch.allclose(v[0, :2], motion[0, :2], atol=1e-6) and torch.equal(v[0, 2], torch.zeros(2))
+    # The oracle's: the same object slot in both frames, whatever the distance.
+    v = model.observe_velocity(ents(boxes), ents(earlier), order=torch.arange(n)[None]).velocity
+    assert torch.allclose(v, motion, atol=1e-6)
+
+
+def test_context_needs_a_d_that_reads_velocity():
+    with pytest.raises(ValueError, match="dynamics.velocity"):
+        _cfg("clips.context=2")
+
+
+@pytest.mark.parametrize("floor,matched", [(0.0, [True, True]), (0.9, [True, False])])
+def test_unsure_future_detections_are_no_targets(floor, matched):
+    from opa.model import Entities
+    from opa.segmenter import Detections
+
+    model = OPA(_cfg("model.association=hungarian", "model.gate=0.1", f"model.target_min_score={floor}").model,
+                load_init=False)
+    s = model.image_size
+    pred = Entities(torch.tensor([[[0.2, 0.2, 0.1, 0.1], [0.8, 0.8, 0.1, 0.1]]]), torch.zeros(1, 2, 256, 14, 14),
+                    torch.zeros(1, 2, 14, 14), torch.ones(1, 2, dtype=torch.bool), torch.ones(1, 2))
+    centres = torch.tensor([[0.22, 0.2], [0.78, 0.8]]) * s
+    boxes = torch.cat([centres - 0.05 * s, centres + 0.05 * s], 1)
+    dets = [Detections(boxes=boxes, scores=torch.tensor([0.95, 0.5]), masks=torch.ones(2, 28, 28),
+                       features=torch.ones(2, 256, 14, 14))]
+    tgt = model._future_targets(dets, pred)
+    assert tgt["matched"][0].tolist() == matched
+    assert torch.allclose(tgt["boxes"][0, 0, :2], torch.tensor([0.22, 0.2]), atol=1e-5)

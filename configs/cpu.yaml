@@ -9,19 +9,17 @@ schedule: staged
 # Weights and evaluation stay float32; the run's config.yaml records what auto became.
 precision: auto
 # The cache's segmenter passes likewise (bf16 about 2.5 x faster with AMX: bench/segmenter.py).
-# dynamics_share 0.5: half the training time after caching goes to the dynamics stage (D alone on L_con, no
-# frame rendered, 16 clips a step: 3.7 steps/s here against stage 1's 1.6, bench/train_step.py). On the
-# quickstart's data the oracle's D then moves objects with a mean squared centre error 0.27 x holding still's
-# (own test split; 0.64 on the unseen look) against 0.83 (0.90) without the stage (docs/results.md).
-# cache.max_share 0.25: caching stops after a quarter of max_minutes, so more data never leaves no time to train.
-staged: {share: 0.7, dynamics_share: 0.5, epoch_steps: 50, dynamics_batch_size: 16, cache: {bf16: auto, max_share: 0.25}}
+# cache.max_share 0.25: caching stops after a quarter of max_minutes, so more data never leaves no time to train
+# (the quickstart's 512 frames take 99 s of OPA's 105 s bound here).
+# No dynamics stage by default (dynamics_share 0): with detected objects it made the quickstart's OPA worse here
+# (1.025 / 1.123 x copy-last own / unseen against 0.986 / 0.898 on the same data and segmenter), though it
+# teaches the oracle's D motion (centre error 0.27-0.45 x holding still's against 0.83): docs/results.md,
+# which gives the overrides that turn it and the relational D on.
+staged: {share: 0.7, epoch_steps: 50, cache: {bf16: auto, max_share: 0.25}}
 model:
   # roi_sampling 1: as configs/pretrain-seg-cpu.yaml trains it (one RoIAlign sample per bin).
   segmenter: {backbone: resnet18, init: none, image_size: 112, roi_sampling: 1}
-  # D sees the other entities (attention over their states and relative geometry) and its own last motion;
-  # a 1 x 1 convolution takes the 257-channel patch to 32 first (4.5 x faster dynamics stage than the
-  # authors' 257 -> 128 3 x 3 stack: bench/train_step.py). Measured together on the oracle (docs/results.md).
-  dynamics: {latent: 64, hidden: 64, layers: 4, interaction: attention, velocity: true, width: 32, reduce: 32}
+  dynamics: {latent: 64, hidden: 64, layers: 4}
   # F also sees the input pixels under each box (a residual on them): measured on 200 videos,
   # it beats copy-last at every step in 15 minutes; features alone lose at step 1.
   # F corrects a 56 px crop of the object (a 14 px one blurs it before it moves), the refiner leaves the
@@ -35,20 +33,11 @@ model:
   # unseen-look set (seed 2000): MSE / copy-last 0.977 -> 0.927 there (README).
   min_score: 0.9
   entities: 6
-  # Targets of L_con: detections at 0.9 or more, associated one to one within 0.1 of the image (11 px a step).
-  # A weak segmenter's unsure detections and far matches taught the dynamics stage motion that was association
-  # noise: OPA on the quickstart's data (mask AP50 0.16) scored 1.201 / 1.131 x copy-last with nearest and
-  # every detection, 1.064 / 1.116 gated, 0.982 / 0.968 gated and confident (own / unseen; docs/results.md).
-  target_min_score: 0.9
-  association: hungarian
-  gate: 0.1
+  association: nearest
   # con_box 100 (8 x the authors' 12.5 in our units, configs/paper.yaml): at 1.0 D learned no motion at all
   # (zeroing its box output changed nothing); at 100, 15 min on hard200 take MSE / copy-last 0.952 -> 0.904
   # on hard200's test split and 0.931 -> 0.854 on the unseen look (README).
-  # pred_trains_dynamics false: L_pred trains G, L_con trains D. With L_pred reaching D, 50 steps of stage 1
-  # raised the oracle's val box error 0.0049 -> 0.0071 after the dynamics stage; without, it kept falling
-  # (0.0043 -> 0.0041, docs/results.md).
-  loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 100.0, con_patch: 0.01, seg_frames: first, pred_trains_dynamics: false}
+  loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 100.0, con_patch: 0.01, seg_frames: first}
 clips: {size: 112, starts: random, stride: 2, context: 1, horizon: 3}
 val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
 optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99}

@@ -52,19 +52,16 @@ _SEG = SegmenterConfig(backbone="resnet18", init="none", image_size=112, roi_sam
 
 def _train_defaults() -> TrainConfig:
     return TrainConfig(
-        # D as configs/cpu.yaml has it (the reasons are written there).
-        model=ModelConfig(segmenter=_SEG, dynamics=DynamicsConfig(latent=64, hidden=64, layers=4, width=32, reduce=32,
-                                                                   interaction="attention", velocity=True),
+        model=ModelConfig(segmenter=_SEG, dynamics=DynamicsConfig(latent=64, hidden=64, layers=4),
                           generator=GeneratorConfig(hourglass_features=32, hourglass_depth=2,
                                                     appearance="features+pixels", pixel_size=56,
                                                     refine_background=False),
-                          entities=6, loss=LossConfig(con_box=100.0, con_patch=0.01, pred_trains_dynamics=False),
-                          copy_from="input",
-                          min_score=0.9, target_min_score=0.9, association="hungarian", gate=0.1),
+                          entities=6, loss=LossConfig(con_box=100.0, con_patch=0.01), copy_from="input",
+                          min_score=0.9),
         clips=ClipConfig(size=112, starts="random", stride=2, context=1, horizon=3),
         val_clips=ClipConfig(size=112, starts="fixed", start=4, stride=2, context=1, horizon=3),
         optim=OptimConfig(lr_dynamics=1e-3, lr_generator=1e-3, lr_segmenter=1e-4, decay=0.99),
-        schedule="staged", staged=StagedConfig(share=0.7, dynamics_share=0.5, epoch_steps=50, dynamics_batch_size=16,
+        schedule="staged", staged=StagedConfig(share=0.7, epoch_steps=50,
                                               cache=CacheConfig(bf16="auto", max_share=0.25)),
         max_epochs=200, batch_size=4, log_images=4, accelerator="cpu", precision="auto")
 

@@ -212,9 +212,17 @@ class OPA(nn.Module):
         else:
             with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze_segmenter):
                 dets = self.segmenter.detect(image)
-        ent = select_entities(dets, self.cfg.entities, self.image_size, self.cfg.dynamics.patch_size,
-                              self.cfg.min_score)
-        return ent, seg_losses
+        return self._entities_of(dets), seg_losses
+
+    def _entities_of(self, dets: Sequence[Detections]) -> Entities:
+        """:func:`select_entities` with this model's N, size, patch and ``min_score``."""
+        return select_entities(dets, self.cfg.entities, self.image_size, self.cfg.dynamics.patch_size,
+                               self.cfg.min_score)
+
+    def _earlier_entities(self, image: torch.Tensor) -> Entities:
+        """Entities of the context frame before the input, as the future frames' targets are found: no
+        gradient, and BatchNorm's statistics left alone."""
+        return self._entities_of(self.segmenter.detect_targets(image))
 
     def encode_gt(self, image: torch.Tensor, gt: dict[str, torch.Tensor], t: int = 0,
                   order: torch.Tensor | None = None) -> tuple[Entities, torch.Tensor]:
@@ -274,9 +282,7 @@ class OPA(nn.Module):
         else:
             state, _ = self.encode(image)
             if c0:
-                with torch.no_grad():
-                    earlier, _ = self.encode(history[:, -1])
-                state = self.observe_velocity(state, earlier)
+                state = self.observe_velocity(state, self._earlier_entities(history[:, -1]))
         return self._roll(image, state, steps)
 
     def observe_velocity(self, state: Entities, earlier: Entities, order: torch.Tensor | None = None) -> Entities:
@@ -385,10 +391,7 @@ class OPA(nn.Module):
         else:
             state, seg = self.encode(frames[:, c0], targets[c0] if use_seg else None)
             if c0:
-                # As the future frames' targets: no gradient, and BatchNorm's statistics left alone.
-                earlier = select_entities(self.segmenter.detect_targets(frames[:, c0 - 1]), self.cfg.entities,
-                                          self.image_size, self.cfg.dynamics.patch_size, self.cfg.min_score)
-                state = self.observe_velocity(state, earlier)
+                state = self.observe_velocity(state, self._earlier_entities(frames[:, c0 - 1]))
             # The real future frames' detections only pick targets: one batched pass, no gradient.
             future = self.segmenter.detect_targets(frames[:, context:].flatten(0, 1)) if k_steps else []
 
@@ -471,12 +474,8 @@ class OPA(nn.Module):
         from the frame before when there is one."""
         t = context - 1
         if not self.oracle:
-            def at(f: int) -> Entities:
-                return select_entities(objects.detections(f), self.cfg.entities, self.image_size,
-                                       self.cfg.dynamics.patch_size, self.cfg.min_score)
-
-            state = at(t)
-            return (self.observe_velocity(state, at(t - 1)) if t else state), None
+            state = self._entities_of(objects.detections(t))
+            return (self.observe_velocity(state, self._entities_of(objects.detections(t - 1))) if t else state), None
         valid = torch.arange(objects.boxes.shape[2], device=objects.boxes.device)[None] < objects.count[:, :1]
         order = largest_visible({"boxes": objects.boxes, "visible": objects.scores > 0, "valid": valid},
                                 t, self.cfg.entities)

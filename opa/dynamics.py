@@ -25,6 +25,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from opa.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh  # noqa: F401  (re-exported: D's callers convert with them)
 from opa.config import option
 
 
@@ -51,18 +52,6 @@ class DynamicsConfig:
         False, "feed D each entity's last predicted centre motion (zero at the first step), so that it can "
         "accelerate: a block falling from rest moves 1 : 3 : 5 over three steps, and a D that sees only the box "
         "and patch tends to one speed, too fast at the first step and too slow at the last")
-
-
-def xyxy_to_cxcywh(boxes: torch.Tensor, size: int | float) -> torch.Tensor:
-    """Pixel ``(x0, y0, x1, y1)`` to normalised ``(cx, cy, w, h)``."""
-    x0, y0, x1, y1 = boxes.unbind(-1)
-    return torch.stack([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0], -1) / size
-
-
-def cxcywh_to_xyxy(boxes: torch.Tensor, size: int | float) -> torch.Tensor:
-    """Normalised ``(cx, cy, w, h)`` to pixel ``(x0, y0, x1, y1)``."""
-    cx, cy, w, h = boxes.unbind(-1)
-    return torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], -1) * size
 
 
 class PatchEncoder(nn.Module):

@@ -13,17 +13,25 @@ gamma pastes a patch-space map into the image at a box by an affine
 ``grid_sample``, so gradients reach the boxes as well as the patches. Where
 object masks overlap, their weights are normalised so they never sum past 1
 (the authors used a softmax with a background logit for the same reason).
+
+The paper's G resamples an object twice (features cropped into a patch, the patch
+pasted at the predicted box) and fills what objects uncover with Psi once Psi has
+learnt to. ``appearance: warp`` draws each object and its mask straight from I^t by
+one warp from its box to the predicted one (F's correction added), ``mask_edges:
+guided`` sharpens the masks on I^t's own edges first, and ``fill`` picks Psi,
+OpenCV's inpainting, or Psi as a residual on the inpainting for M_synth.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any, Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torchvision.ops import roi_align
 
+from opa.boxes import crop, paste, warp
 from opa.config import option
 
 
@@ -33,36 +41,32 @@ class GeneratorConfig:
     hourglass_features: int = option(32, "features of the hourglass networks Psi and the refiner")
     hourglass_depth: int = option(2, "down/up-sampling levels of each hourglass")
     refine: bool = option(True, "refine I_un with a second hourglass (the paper); off: I_hat = I_un")
-    appearance: Literal["features", "features+pixels"] = option(
+    appearance: Literal["features", "features+pixels", "warp"] = option(
         "features", "what F decodes: the patch features (the paper), or the features beside the input frame's "
-        "pixels under the entity's box, as a residual on them (G then starts as copy-last)")
+        "pixels under the entity's box, as a residual on them (G then starts as copy-last); warp: the object "
+        "and its mask are drawn straight from the frame G copies from by one resampling from the entity's box "
+        "there to its predicted box (boxes.warp: exact for a box that stays or moves whole pixels), F's "
+        "correction added on top, and the frame composed as a residual on that frame (an untrained G with the "
+        "boxes held returns it bit for bit). D's predicted mask then trains through L_con only")
     pixel_size: int = option(
         0, "features+pixels: the resolution of the pixel crop F corrects and G pastes; 0 = the patch size (14). "
         "A 14 px patch pasted into a 50 px box is a blur before anything moves: 56 keeps the object's detail")
+    mask_edges: Literal["none", "guided"] = option(
+        "none", "warp: the input masks (the 14 px patch masks pasted at their boxes, soft over 2-4 px) sharpened "
+        "on the frame's own edges by a guided filter (He et al. 2010) before they move, so a pasted edge follows "
+        "the object's outline")
+    guided_radius: int = option(2, "mask_edges guided: the filter's window radius in pixels")
+    guided_eps: float = option(1e-3, "mask_edges guided: its regulariser (intensity variance below it is smoothed)")
+    fill: Literal["psi", "inpaint", "inpaint+psi"] = option(
+        "psi", "what fills the pixels objects uncover (M_synth, Eq. 9): Psi, the hourglass on I_obj and I_back "
+        "(the paper); inpaint: OpenCV's inpainting of the frame with the objects' footprints removed (no "
+        "weights, so right from the first step); inpaint+psi: Psi as a residual on that inpainting")
+    inpaint_method: Literal["telea", "ns"] = option("telea", "cv2.inpaint's method: Telea's fast marching, or "
+                                                   "Navier-Stokes")
+    inpaint_radius: int = option(3, "cv2.inpaint's neighbourhood radius in pixels")
     refine_background: bool = option(
         True, "the refinement network may change every pixel (the paper); false: it only changes pixels that "
         "are not background copied from the input (1 - M_back), so the background stays an exact copy")
-
-
-def paste(patch: torch.Tensor, boxes: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """gamma (Eq. 4): patch-space maps (M, C, P, P) into (M, C, H, W) images at normalised cxcywh boxes.
-
-    Pixels outside the box are zero. Differentiable in both ``patch`` and ``boxes``.
-    """
-    m = patch.shape[0]
-    h, w = size
-    # In float32 even under bf16 autocast: a bfloat16 transform misplaces a small box by ~0.3 px.
-    patch = patch.float()
-    cx, cy, bw, bh = boxes.float().unbind(-1)
-    bw, bh = bw.clamp(min=1e-3), bh.clamp(min=1e-3)
-    theta = torch.zeros(m, 2, 3, dtype=torch.float32, device=patch.device)
-    # Output coordinate u in [-1, 1] samples the patch at (u - centre) / half-size.
-    theta[:, 0, 0] = 1 / bw
-    theta[:, 0, 2] = -(2 * cx - 1) / bw
-    theta[:, 1, 1] = 1 / bh
-    theta[:, 1, 2] = -(2 * cy - 1) / bh
-    grid = F.affine_grid(theta, [m, patch.shape[1], h, w], align_corners=False)
-    return F.grid_sample(patch, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
 class FeatureToPixels(nn.Module):
@@ -85,6 +89,11 @@ class FeatureToPixels(nn.Module):
             nn.init.zeros_(self.net[-1].weight)
             nn.init.zeros_(self.net[-1].bias)
 
+    def correction(self, f: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+        """(M, 3, P, P): F's additive change to an object's pixels, from its features and its pixels (M, 3, P, P);
+        zero at start (the ``warp`` appearance adds it to the warped object)."""
+        return self.net(torch.cat([f, pixels], 1))
+
     def forward(self, f: torch.Tensor, pixels: torch.Tensor | None = None) -> torch.Tensor:
         """RGB patches from features (M, C, P, P); with pixels (M, 3, Q, Q), Q >= P, at Q x Q."""
         if not self.uses_pixels:
@@ -95,17 +104,6 @@ class FeatureToPixels(nn.Module):
         if pixels.shape[-1] != p:
             correction = F.interpolate(correction, size=pixels.shape[-2:], mode="bilinear", align_corners=False)
         return torch.sigmoid(torch.logit(pixels.clamp(1e-3, 1 - 1e-3)) + correction)
-
-
-def crop(image: torch.Tensor, boxes: torch.Tensor, patch: int) -> torch.Tensor:
-    """The pixels of ``image`` (B, 3, H, W) under normalised cxcywh ``boxes`` (B, N, 4): (B*N, 3, P, P)."""
-    b, n = boxes.shape[:2]
-    h, w = image.shape[-2:]
-    cx, cy, bw, bh = boxes.unbind(-1)
-    xyxy = torch.stack([(cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h], -1)
-    idx = torch.arange(b, device=image.device, dtype=image.dtype)[:, None, None].expand(b, n, 1)
-    rois = torch.cat([idx, xyxy.to(image.dtype)], -1).flatten(0, 1)
-    return roi_align(image, rois, output_size=patch, spatial_scale=1.0, sampling_ratio=2, aligned=True)
 
 
 class Hourglass(nn.Module):
@@ -133,6 +131,36 @@ class Hourglass(nn.Module):
         return self.out(h)
 
 
+def guided_filter(guide: torch.Tensor, src: torch.Tensor, radius: int, eps: float) -> torch.Tensor:
+    """He et al.'s guided filter: ``src`` (B, M, H, W) smoothed but with the edges of ``guide`` (B, 1, H, W).
+
+    Per window q = a I + b, a = cov(I, p) / (var(I) + eps), b = mean(p) - a mean(I), and the
+    window means of a and b applied at each pixel; box means by average pooling.
+    """
+    def box(x: torch.Tensor) -> torch.Tensor:
+        return F.avg_pool2d(x, 2 * radius + 1, stride=1, padding=radius, count_include_pad=False)
+
+    mean_i, mean_p = box(guide), box(src)
+    a = (box(guide * src) - mean_i * mean_p) / (box(guide * guide) - mean_i ** 2 + eps)
+    b = mean_p - a * mean_i
+    return (box(a) * guide + box(b)).clamp(0, 1)
+
+
+def inpaint(image: torch.Tensor, hole: torch.Tensor, radius: int, method: str) -> torch.Tensor:
+    """``image`` (B, 3, H, W) with the pixels where ``hole`` (B, H, W) is true filled by cv2.inpaint.
+
+    No gradient (OpenCV works on 8-bit copies); what is not a hole comes back as it was in 8 bits,
+    which is why callers take only the holes from it.
+    """
+    import cv2
+
+    flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
+    rgb = (image.detach().float().clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+    masks = hole.detach().cpu().numpy().astype(np.uint8)
+    out = [cv2.inpaint(np.ascontiguousarray(x), m, radius, flag) if m.any() else x for x, m in zip(rgb, masks)]
+    return torch.from_numpy(np.stack(out)).to(image.device).permute(0, 3, 1, 2).float() / 255
+
+
 def _normalise(masks: torch.Tensor) -> torch.Tensor:
     """Per-pixel object weights (B, N, 1, H, W) scaled so their sum never exceeds 1."""
     total = masks.sum(1, keepdim=True)
@@ -145,13 +173,35 @@ class Generator(nn.Module):
     def __init__(self, cfg: GeneratorConfig):
         super().__init__()
         self.cfg = cfg
-        self.to_pixels = FeatureToPixels(cfg.feature_channels, 3 if cfg.appearance == "features+pixels" else 0)
-        self.psi = Hourglass(6, 3, cfg.hourglass_features, cfg.hourglass_depth)
+        self.warps = cfg.appearance == "warp"
+        self.to_pixels = FeatureToPixels(cfg.feature_channels, 0 if cfg.appearance == "features" else 3)
+        self.psi: Hourglass | None = None
+        if cfg.fill != "inpaint":
+            self.psi = Hourglass(9 if cfg.fill == "inpaint+psi" else 6, 3, cfg.hourglass_features,
+                                 cfg.hourglass_depth)
+        if cfg.fill == "inpaint+psi":
+            # A residual on the inpainting, zero at start: Psi learns what inpainting gets wrong.
+            nn.init.zeros_(self.psi.out.weight)
+            nn.init.zeros_(self.psi.out.bias)
         self.refiner = Hourglass(3, 3, cfg.hourglass_features, cfg.hourglass_depth) if cfg.refine else None
         if self.refiner is not None:
             # Start as the identity (I_hat = I_un): refinement learns edges, not dynamics.
             nn.init.zeros_(self.refiner.out.weight)
             nn.init.zeros_(self.refiner.out.bias)
+
+    def fill(self, image: torch.Tensor, i_obj: torch.Tensor, i_back: torch.Tensor, footprint: torch.Tensor
+             ) -> torch.Tensor:
+        """What M_synth takes (Eq. 9): Psi(I_obj, I_back), the inpainting of ``image`` where the objects
+        were (``footprint`` (B, 1, H, W), their summed masks there), or Psi as a residual on it."""
+        if self.cfg.fill == "psi":
+            return torch.sigmoid(self.psi(torch.cat([i_obj, i_back], 1)))
+        # The footprints of every entity, a pixel wider than their soft edges, so the inpainting reads only
+        # pixels no object covers: filling from the object that left would paint it back as a smear.
+        hole = F.max_pool2d((footprint > 0.05).float(), 3, stride=1, padding=1)[:, 0] > 0
+        base = inpaint(image, hole, self.cfg.inpaint_radius, self.cfg.inpaint_method)
+        if self.psi is None:
+            return base
+        return (base + self.psi(torch.cat([i_obj, i_back, base], 1))).clamp(0, 1)
 
     def forward(self, image: torch.Tensor, seg_boxes: torch.Tensor, seg_masks: torch.Tensor,
                 dyn_boxes: torch.Tensor, dyn_feats: torch.Tensor, dyn_masks: torch.Tensor,
@@ -160,24 +210,48 @@ class Generator(nn.Module):
 
         Returns every part of Eqs. 4-9: ``I_hat``, ``I_un``, ``I_obj``, ``I_back``, ``I_synth``,
         ``M_back``, ``M_synth``, ``M_dyn`` (B, N, 1, H, W), ``M_seg``.
+
+        With the ``warp`` appearance each object and its mask move from x_seg to x_dyn by one
+        resampling of ``image`` (plus F's correction), M_synth is what the objects leave that
+        no object covers, M_seg - M_dyn, and I_un = I + sum_i w_i (O_i - I) + M_synth (fill - I),
+        Eqs. 5-9 rearranged so that unmoved objects give back I exactly.
         """
         b, n = dyn_boxes.shape[:2]
         h, w = image.shape[-2:]
+        p = dyn_feats.shape[-1]
         v = valid.float()[:, :, None, None, None]
         m_seg = paste(seg_masks.flatten(0, 1)[:, None], seg_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
-        m_dyn = paste(dyn_masks.flatten(0, 1)[:, None], dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
-        pixels = (crop(image, seg_boxes, self.cfg.pixel_size or dyn_feats.shape[-1])
-                  if self.to_pixels.uses_pixels else None)
-        rgb = self.to_pixels(dyn_feats.flatten(0, 1), pixels)  # F(f_dyn), (B*N, 3, P, P)
-        obj = paste(rgb, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
+        if self.warps:
+            if self.cfg.mask_edges == "guided":
+                gray = image.float().mean(1, keepdim=True)
+                m_seg = guided_filter(gray, m_seg[:, :, 0], self.cfg.guided_radius, self.cfg.guided_eps)[:, :, None] * v
+            frame = image.float()[:, None].expand(-1, n, -1, -1, -1)
+            moved = warp(torch.cat([frame, m_seg], 2), seg_boxes, dyn_boxes)  # one resampling of both
+            correction = self.to_pixels.correction(dyn_feats.flatten(0, 1), crop(image, seg_boxes, p).float())
+            obj = moved[:, :, :3] + paste(correction, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
+            m_dyn = moved[:, :, 3:] * v
+        else:
+            m_dyn = paste(dyn_masks.flatten(0, 1)[:, None], dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
+            pixels = (crop(image, seg_boxes, self.cfg.pixel_size or p) if self.to_pixels.uses_pixels else None)
+            rgb = self.to_pixels(dyn_feats.flatten(0, 1), pixels)  # F(f_dyn), (B*N, 3, P, P)
+            obj = paste(rgb, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
         weight = _normalise(m_dyn)
         i_obj = (weight * obj).sum(1)  # Eq. 5
         m_dyn_sum = weight.sum(1)
-        m_back = (1 - _normalise(m_seg).sum(1) - m_dyn_sum).clamp(0, 1)  # Eq. 6
+        m_seg_sum = _normalise(m_seg).sum(1)
+        if self.warps:
+            m_synth = (m_seg_sum - m_dyn_sum).clamp(0, 1)
+            m_back = 1 - m_dyn_sum - m_synth
+        else:
+            m_back = (1 - m_seg_sum - m_dyn_sum).clamp(0, 1)  # Eq. 6
+            m_synth = (1 - m_back - m_dyn_sum).clamp(0, 1)  # Eq. 8
         i_back = m_back * image  # Eq. 7
-        m_synth = (1 - m_back - m_dyn_sum).clamp(0, 1)  # Eq. 8
-        i_synth = m_synth * torch.sigmoid(self.psi(torch.cat([i_obj, i_back], 1)))  # Eq. 9
-        i_un = i_back + i_obj + i_synth
+        fill = self.fill(image, i_obj, i_back, m_seg_sum)
+        i_synth = m_synth * fill  # Eq. 9
+        if self.warps:
+            i_un = image + (weight * (obj - image[:, None])).sum(1) + m_synth * (fill - image)
+        else:
+            i_un = i_back + i_obj + i_synth
         if self.refiner is None:
             i_hat = i_un
         elif self.cfg.refine_background:

@@ -24,8 +24,9 @@ from torch import nn
 from opa.association import associate
 from opa.config import option
 from opa.data.clips import largest_visible
-from opa.dynamics import Dynamics, DynamicsConfig, cxcywh_to_xyxy, xyxy_to_cxcywh
-from opa.generator import Generator, GeneratorConfig, crop, paste
+from opa.boxes import crop, cxcywh_to_xyxy, paste, xyxy_to_cxcywh
+from opa.dynamics import Dynamics, DynamicsConfig
+from opa.generator import Generator, GeneratorConfig
 from opa.segmenter import Detections, Segmenter, SegmenterConfig, build_segmenter
 
 

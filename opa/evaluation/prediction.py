@@ -12,6 +12,12 @@ Frame metrics, per predicted step k and per clip, then mean and standard error
   Computed only when the AlexNet ImageNet weights are on this machine; else it
   is reported as unavailable, with the file that would enable it.
 
+Sharpness, where the data has ground truth boxes: per step, the gradient energy (the sum
+of squared forward differences, averaged over channels) of the prediction over that of
+the true frame inside the boxes of the objects that moved (their true boxes at the input
+frame and at the step: where an object went and what it left), summed over the clips
+before dividing. 1 is as sharp as the truth; a blur or a smear is below it.
+
 Object metrics, where the data has ground truth and the model predicts objects:
 entities are matched one-to-one to the ground-truth objects of the input frame
 (Hungarian on box IoU, pairs with IoU >= 0.5), then per step the distance in
@@ -163,7 +169,7 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     ``static`` holds, for the same objects, the error of holding each box where it was found
     at the input frame: what D's motion has to beat.
     """
-    from opa.dynamics import cxcywh_to_xyxy
+    from opa.boxes import cxcywh_to_xyxy
 
     steps = len(outs)
     centre: list[list[float]] = [[] for _ in range(steps)]
@@ -196,6 +202,47 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
                     iou[k].append(float((m & g).sum() / union) if union > 0 else 0.0)
     return {"centre": centre, "static": static, "iou": iou, "matched": [matched], "objects": [total],
             "entities": [entities]}
+
+
+# ---- sharpness ----------------------------------------------------------------------------
+
+def moved_regions(gt: dict[str, torch.Tensor], context: int, steps: int, size: int, min_motion: float = 0.5
+                  ) -> torch.Tensor:
+    """(B, K, H, W) bool: per predicted step, the union of the true boxes (at the input frame and at the
+    step) of the objects whose centre has moved more than ``min_motion`` px since the input frame."""
+    boxes = gt["boxes"].float()
+    b = boxes.shape[0]
+    t0 = context - 1
+    region = torch.zeros(b, steps, size, size, dtype=torch.bool)
+    centre = (boxes[..., :2] + boxes[..., 2:]) / 2
+    for k in range(steps):
+        t = t0 + 1 + k
+        moved = (gt["visible"][:, t0] & gt["visible"][:, t] & gt["valid"]
+                 & (torch.linalg.vector_norm(centre[:, t] - centre[:, t0], dim=-1) > min_motion))
+        for i, o in torch.nonzero(moved).tolist():
+            for box in (boxes[i, t0, o], boxes[i, t, o]):
+                x0, y0 = (int(v) for v in box[:2].floor().clamp(0, size).tolist())
+                x1, y1 = (int(v) for v in box[2:].ceil().clamp(0, size).tolist())
+                region[i, k, y0:y1, x0:x1] = True
+    return region
+
+
+def gradient_energy(frames: torch.Tensor, region: torch.Tensor) -> torch.Tensor:
+    """(B, K): the sum over ``region`` (B, K, H, W) of |dI/dx|^2 + |dI/dy|^2 (forward differences, the
+    channels' mean) of ``frames`` (B, K, 3, H, W)."""
+    f = frames.float()
+    energy = torch.zeros(f.shape[:2] + f.shape[-2:])
+    energy[..., :, :-1] += ((f[..., :, 1:] - f[..., :, :-1]) ** 2).mean(2)
+    energy[..., :-1, :] += ((f[..., 1:, :] - f[..., :-1, :]) ** 2).mean(2)
+    return (energy * region).sum((-2, -1))
+
+
+def sharpness_summary(pred: list[torch.Tensor], truth: list[torch.Tensor]) -> dict[str, Any]:
+    """Per step and over all steps, the summed gradient energy of the predictions over the truth's."""
+    p, t = torch.cat(pred).double(), torch.cat(truth).double()
+    ratio = lambda a, b: float(a / b) if b > 0 else None  # noqa: E731
+    return {"per_step": [ratio(p[:, k].sum(), t[:, k].sum()) for k in range(p.shape[1])],
+            "mean": ratio(p.sum(), t.sum()), "clips": int((t.sum(1) > 0).sum())}
 
 
 # ---- the evaluation -----------------------------------------------------------------------
@@ -257,6 +304,8 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
     log(lpips_msg)
     values: dict[str, dict[str, list[torch.Tensor]]] = {n: {m: [] for m in FRAME_METRICS} for n in models}
     objects: dict[str, dict[str, list]] = {}
+    sharp: dict[str, list[torch.Tensor]] = {n: [] for n in models}
+    sharp_truth: list[torch.Tensor] = []
     draw: dict[str, Any] = {"truth": [], "frames": {n: [] for n in models}, "parts": {}}
     loader = DataLoader(ds, batch_size=cfg.batch_size, collate_fn=collate_clips)
     for batch in tqdm(loader, desc=f"evaluate {cfg.split}", unit="batch", dynamic_ncols=True):
@@ -264,6 +313,9 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
         gt = batch["gt"]
         context, truth = frames[:, clips.context - 1], frames[:, clips.context:]
         steps = truth.shape[1]
+        region = moved_regions(gt, clips.context, steps, frames.shape[-1]) if gt is not None else None
+        if region is not None:
+            sharp_truth.append(gradient_energy(truth, region))
         need = min(max(0, cfg.samples - len(draw["truth"])), frames.shape[0])
         draw["truth"].extend(np.stack([to_uint8(f) for f in clip]) for clip in frames[:need, clips.context - 1:])
         for name, model in models.items():
@@ -288,6 +340,8 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
             v["ssim"].append(ssim_per_step(pred, truth))
             if lpips_fn is not None:
                 v["lpips"].append(lpips_fn(pred.flatten(0, 1), truth.flatten(0, 1)).view(pred.shape[:2]))
+            if region is not None:
+                sharp[name].append(gradient_energy(pred, region))
             if gt is not None and "boxes_in" in outs[0]:
                 errs = object_errors(outs, gt, clips.context, frames.shape[-1])
                 acc = objects.setdefault(name, {"centre": [[] for _ in range(steps)],
@@ -314,7 +368,10 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                      "horizon": clips.horizon, "size": clips.size, "starts": clips.starts},
         "notes": {"mse": "mean per pixel of the squared error on [0, 1] (the paper's form)",
                   "psnr": f"dB, data range 1, capped at {PSNR_CAP:.0f}", "ssim": "torchmetrics, Gaussian 11, sigma 1.5",
-                  "lpips": lpips_msg, "stderr": "std / sqrt(clips), one clip per video in the paper's protocol"},
+                  "lpips": lpips_msg,
+                  "sharpness": "gradient energy of the prediction over the truth's inside the moved objects' "
+                               "true boxes (input frame and step), summed over clips; 1 = as sharp as the truth",
+                  "stderr": "std / sqrt(clips), one clip per video in the paper's protocol"},
         "lpips_available": lpips_fn is not None, "models": {},
     }
     for name in models:
@@ -322,6 +379,8 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
         for metric in FRAME_METRICS:
             if values[name][metric]:
                 entry[metric] = _summary(torch.cat(values[name][metric]).double())
+        if sharp[name]:
+            entry["sharpness"] = sharpness_summary(sharp[name], sharp_truth)
         if name in objects:
             o = objects[name]
             entry["objects"] = {
@@ -375,6 +434,10 @@ def metric_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
                 rows.append([name, "MSE / copy-last"] + [ratio(a, b) for a, b in zip(v["mse"]["per_step"],
                                                                                    base["per_step"])]
                             + [ratio(v["mse"], base)])
+    for name, v in models.items():
+        if "sharpness" in v:
+            sh = v["sharpness"]
+            rows.append([name, "sharpness (moved boxes)"] + [fmt(x, 3) for x in sh["per_step"]] + [fmt(sh["mean"], 3)])
     return head, rows
 
 

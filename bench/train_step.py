@@ -1,7 +1,8 @@
 """Steps per second of the dynamics stage (D alone) and stage 1 (D and G) on cached segmenter outputs beside
-the joint step, one run.
+the joint step, one run; or of a pixel baseline's step (method=nofactor, nofactor-gt or simvp).
 
     python bench/train_step.py [--config configs/cpu.yaml] [--steps 3] [--stage1-steps 20] [--batch 4] [precision=32-true]
+    python bench/train_step.py --config configs/cpu.yaml --steps 20 method=simvp
 
 Random clips at the config's resolution, random-init weights. The joint step is the
 paper's (Mask R-CNN forward and backward on the input frame with L_seg, forward on the
@@ -9,6 +10,8 @@ future frames, D, G); its time is split among those parts, the backward pass rep
 as a whole. The stage-1 step reads the same objects from memory, as the cache serves
 them (features in float16), and updates D and G only; the dynamics-stage step reads them
 at ``staged.dynamics_batch_size`` clips of ``staged.dynamics_horizon`` steps and updates D only.
+A pixel baseline's step is its ``losses`` on a batch of random clips (ground-truth boxes for
+nofactor-gt) and an Adam update of all its weights, ``--steps`` of them timed.
 """
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ import torch
 from opa import config as config_lib
 from opa.model import OPA
 from opa.training.cache import find_objects
-from opa.training.train import TrainConfig, with_machine_precision
+from opa.training.train import TrainConfig, build_model, uses_segmenter, with_machine_precision
 
 
 def _timed(store: dict[str, float], name: str, fn):
@@ -49,6 +52,9 @@ def main() -> None:
     batch1 = args.batch or cfg.staged.batch_size or cfg.batch_size
     t_len = cfg.clips.length
     torch.manual_seed(0)
+    if not uses_segmenter(cfg):
+        _pixel_baseline(cfg, batch, args.steps)
+        return
     model = OPA(cfg.model)
     frames = torch.rand(batch, t_len, 3, size, size)
     box = torch.tensor([[size * 0.3, size * 0.3, size * 0.5, size * 0.6]])
@@ -127,6 +133,36 @@ def main() -> None:
         print(f"  {name:<38} {t / args.steps:6.2f} s  {100 * t / total:5.1f}%")
     other = total - sum(times.values())
     print(f"  {'rest (association, losses, entities)':<38} {other / args.steps:6.2f} s  {100 * other / total:5.1f}%")
+
+
+def _pixel_baseline(cfg: TrainConfig, batch: int, steps: int) -> None:
+    """Seconds per training step of nofactor, nofactor-gt or simvp, as Lightning runs it (autocast, Adam)."""
+    size, t_len = cfg.clips.size, cfg.clips.length
+    model = build_model(cfg)
+    frames = torch.rand(batch, t_len, 3, size, size)
+    # Two ground-truth boxes a frame, for nofactor-gt (the others do not read them).
+    boxes = torch.tensor([[0.2, 0.2, 0.4, 0.5], [0.5, 0.5, 0.8, 0.7]]) * size
+    gt = {"boxes": boxes.expand(batch, t_len, 2, 4).clone(), "visible": torch.ones(batch, t_len, 2, dtype=torch.bool),
+          "valid": torch.ones(batch, 2, dtype=torch.bool)}
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    bf16 = cfg.precision.startswith("bf16")
+
+    def step() -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = model.losses(frames, None, gt, cfg.clips.context)[0]["L"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()  # warm-up
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    sec = (time.perf_counter() - start) / steps
+    params = sum(p.numel() for p in model.parameters())
+    print(f"{cfg.method}: {size} px, {cfg.clips.context} context frame(s), {cfg.clips.horizon} predicted, "
+          f"{params / 1e6:.2f} M weights, precision {cfg.precision}, {torch.get_num_threads()} threads")
+    print(f"batch {batch}: {sec:.3f} s/step, {1 / sec:.2f} steps/s, {batch / sec:.1f} clips/s")
 
 
 if __name__ == "__main__":

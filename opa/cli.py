@@ -23,7 +23,7 @@ def _resolve(cls: type, args: argparse.Namespace):
 
 
 def _add_config_args(p: argparse.ArgumentParser, cls: type, skip: Sequence[str] = ()) -> None:
-    p.add_argument("--config", type=Path, default=None, help="YAML config file (see configs/)")
+    p.add_argument("--config", type=Path, default=None, help="YAML config file, or a preset's name (configs/, shipped in the package: cpu.yaml, ...)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="settings overriding the config file")
     config_lib.add_flags(p, cls, skip)
 
@@ -191,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from opa.pseudo_labels import PseudoLabelConfig
     from opa.training.pretrain_seg import PretrainSegConfig
-    from opa.training.train import TrainConfig
+    from opa.training.train import METHODS, TrainConfig
 
     p = sub.add_parser("pseudo-label", help="pseudo ground-truth masks from optical flow (COCO files)",
                        description="Optical flow between consecutive frames, pixels moving more than 1% of the "
@@ -222,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "into OUT/pretrain-seg)")
     p.add_argument("--resume", action="store_true", help="continue the run in OUT from its last checkpoint")
     # dest is not "model": that is the config's model section, which flag_overrides would read.
-    p.add_argument("--model", dest="model_name", choices=["opa", "opa-oracle", "nofactor", "nofactor-gt"], default=None,
+    p.add_argument("--model", dest="model_name", choices=list(METHODS), default=None,
                    help="what to train (same as method=...; default opa)")
     _add_config_args(p, TrainConfig)
     p.set_defaults(func=cmd_train)

@@ -5,6 +5,15 @@ defaults, then a YAML file, then command-line overrides, in that order, and
 checks every key against the dataclass so that a typo is an error naming the
 key rather than a silently ignored setting. :func:`save` writes the resolved
 config beside a run's outputs so the run can be repeated.
+
+A YAML file may build on another: any mapping in it may say ``include: FILE``
+(a file beside it, else one of the presets shipped in the package,
+``opa/configs/``), whose values come first and which the mapping's other keys
+override key by key. So a preset is written once: ``configs/cpu.yaml``'s
+``pretrain`` section is ``{include: pretrain-seg-cpu.yaml}``, and the
+quickstart's defaults are read from the same files (:func:`read`). ``--config
+NAME.yaml`` finds a preset by its bare name when no such file is here, so an
+installed opa has them too.
 """
 from __future__ import annotations
 
@@ -20,6 +29,10 @@ import yaml
 from opa.io import atomic_write_text
 
 T = TypeVar("T")
+
+# The presets shipped in the package (package data; ``configs/`` in the repository is a link to it).
+PRESETS = Path(__file__).resolve().parent / "configs"
+INCLUDE = "include"
 
 
 class ConfigError(ValueError):
@@ -190,19 +203,54 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
     return out
 
 
+def preset(name: str | Path) -> Path:
+    """A config file: ``name`` itself, or, when there is no such file and it is a bare name, the preset of that
+    name shipped in the package (``cpu.yaml`` -> ``opa/configs/cpu.yaml``)."""
+    path = Path(name)
+    if not path.exists() and path.parent == Path(".") and (PRESETS / path.name).is_file():
+        return PRESETS / path.name
+    return path
+
+
+def read(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A YAML config file as a mapping, every ``include: FILE`` in it expanded (see the module's notes)."""
+    path = preset(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    seen = (*_seen, path.resolve())
+
+    def expand(node: Any, where: str) -> Any:
+        if not isinstance(node, dict):
+            return node
+        node = {k: expand(v, f"{where}.{k}" if where else str(k)) for k, v in node.items()}
+        if INCLUDE not in node:
+            return node
+        name = node.pop(INCLUDE)
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"{path}: {where + '.' if where else ''}{INCLUDE}: expected a file name, got {name!r}")
+        found = next((c for c in (path.parent / name, PRESETS / name) if c.is_file()), None)
+        if found is None:
+            raise ConfigError(f"{path}: {INCLUDE} {name}: no such file beside it nor among opa's presets ({PRESETS})")
+        if found.resolve() in seen:
+            raise ConfigError(f"{path}: {INCLUDE} {name}: includes itself")
+        return _merge(read(found, seen), node)
+
+    return expand(data, "")
+
+
 def load(cls: type[T], path: str | Path | None = None, overrides: Iterable[str] | dict | None = None) -> T:
-    """Build ``cls`` from its defaults, then the YAML file at ``path``, then ``overrides``."""
+    """Build ``cls`` from its defaults, then the YAML file at ``path`` (a preset's bare name will do), then
+    ``overrides``."""
     values = to_dict(cls())
     if path is not None:
-        path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: config file not found") from None
-        except yaml.YAMLError as err:
-            raise ConfigError(f"{path}: not valid YAML: {err}") from err
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping at the top level")
+        path = preset(path)
+        data = read(path)
         try:
             _build(cls, _merge(values, data))
         except ConfigError as err:

@@ -25,7 +25,7 @@ pairs, flow at 112 px, components >= 200 px; moved objects, IoU >= 0.5):
 paper rule precision 0.50 / recall 0.31; ``affine`` lowers precision (DIS
 flow inside a plain block is interpolated from its edges, so the residuals
 do not follow the objects' outlines); ``colour`` 0.88 / 0.76. Numbers on the
-other looks are in the README. Everything is numpy and OpenCV, at model
+other looks are in docs/results.md. Everything is numpy and OpenCV, at model
 resolution.
 """
 from __future__ import annotations

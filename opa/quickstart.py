@@ -5,7 +5,8 @@ Stages, each skipped (or resumed) when its output is already there:
 1. simulate a small ShapeStacks-style set            -> OUT/data
 2. pseudo-label it from optical flow                 -> OUT/data/labels
 3. pre-train the segmenter on the pseudo labels      -> OUT/runs/pretrain-seg
-4. train OPA, OPA-oracle, no-factor, no-factor-GT    -> OUT/runs/<method>
+4. train OPA, OPA-oracle, no-factor, no-factor-GT,   -> OUT/runs/<method>
+   simvp
 5. evaluate them with copy-last and the ceilings     -> OUT/runs/opa/eval-test
    (gt-shift, gt-shift-fill) on the test split
 6. simulate a test set in a look training never saw  -> OUT/data-unseen
@@ -18,8 +19,9 @@ camera poses the hard look never draws: the number that says whether a model
 works on videos unlike its training set.
 
 Every training stage is bounded in wall time (``*_minutes``), so the total is
-predictable on a 2-core CPU; ``configs/quickstart.yaml`` holds the same
-defaults as a file to edit.
+predictable on a 2-core CPU. The defaults are read from the presets shipped in the
+package: ``configs/quickstart.yaml`` (a file to copy and edit, ``--config``), which
+builds on ``configs/pretrain-seg-cpu.yaml``, and ``configs/cpu.yaml`` for the training.
 """
 from __future__ import annotations
 
@@ -31,61 +33,52 @@ from typing import Any, Callable
 
 from opa import config as config_lib
 from opa.config import option
-from opa.data.clips import ClipConfig
 from opa.data.simulate import SimConfig
 from opa.evaluation.ceilings import CEILINGS
 from opa.evaluation.prediction import EvalConfig
 from opa.io import atomic_write_json, read_json
-from opa.model import LossConfig, ModelConfig
-from opa.dynamics import DynamicsConfig
-from opa.generator import GeneratorConfig
 from opa.pseudo_labels import PseudoLabelConfig
-from opa.segmenter import SegmenterConfig
-from opa.run_config import SelfTrainConfig
-from opa.training.cache import CacheConfig
 from opa.training.pretrain_seg import PretrainSegConfig
-from opa.training.train import OptimConfig, StagedConfig, TrainConfig
+from opa.training.train import TrainConfig
 
-# One RoIAlign sample per bin: the CPU's training step is dominated by RoIAlign's backward (bench/segmenter.py).
-_SEG = SegmenterConfig(backbone="resnet18", init="none", image_size=112, roi_sampling=1)
+# Every default below is read from the presets shipped in the package (opa/configs, linked as configs/): the
+# quickstart's own values from quickstart.yaml, the segmenter's pre-training from pretrain-seg-cpu.yaml (which
+# quickstart.yaml includes), OPA's training from cpu.yaml (what `opa train --config configs/cpu.yaml` reads).
+# None is typed twice; tests/test_presets.py checks that they agree.
+_QS = config_lib.read(config_lib.PRESETS / "quickstart.yaml")
+
+
+def _section(cls: type, key: str) -> Callable[[], Any]:
+    return lambda: config_lib.load(cls, None, _QS.get(key) or None)
 
 
 def _train_defaults() -> TrainConfig:
-    return TrainConfig(
-        model=ModelConfig(segmenter=_SEG, dynamics=DynamicsConfig(latent=64, hidden=64, layers=4),
-                          generator=GeneratorConfig(hourglass_features=32, hourglass_depth=2,
-                                                    appearance="features+pixels", pixel_size=56,
-                                                    refine_background=False),
-                          entities=6, loss=LossConfig(con_box=100.0, con_patch=0.01), copy_from="input",
-                          min_score=0.9),
-        clips=ClipConfig(size=112, starts="random", stride=2, context=1, horizon=3),
-        val_clips=ClipConfig(size=112, starts="fixed", start=4, stride=2, context=1, horizon=3),
-        optim=OptimConfig(lr_dynamics=1e-3, lr_generator=1e-3, lr_segmenter=1e-4, decay=0.99),
-        schedule="staged", staged=StagedConfig(share=0.7, epoch_steps=50,
-                                              cache=CacheConfig(bf16="auto", max_share=0.25)),
-        max_epochs=200, batch_size=4, log_images=4, accelerator="cpu", precision="auto")
+    """cpu.yaml's training with quickstart.yaml's ``train`` on top. Its ``pretrain`` section stays at the
+    defaults, as it always has here: the quickstart pre-trains in a stage of its own (``pretrain``) and hands
+    the segmenter to every model that has one, so that section is never read."""
+    cpu = config_lib.load(TrainConfig, config_lib.PRESETS / "cpu.yaml", _QS.get("train") or None)
+    return replace(cpu, pretrain=PretrainSegConfig())
 
 
 @dataclass
 class QuickstartConfig:
-    simulate: SimConfig = field(default_factory=lambda: SimConfig(videos=80, frames=16, workers=2, seed=0,
-                                                                  splits="0.7,0.1,0.2", look="hard"))
-    unseen: SimConfig = field(default_factory=lambda: SimConfig(videos=16, frames=16, workers=2, seed=1000,
-                                                                splits="0,0,1", look="unseen"))
-    pseudo_label: PseudoLabelConfig = field(default_factory=PseudoLabelConfig)
-    pretrain: PretrainSegConfig = field(default_factory=lambda: PretrainSegConfig(
-        segmenter=_SEG, steps=300, max_minutes=7.5, batch_size=4, lr=3e-4, warmup_steps=30, val_every=100, viz=4,
-        accelerator="cpu", precision="auto", rounds=2,
-        self_train=SelfTrainConfig(score=0.8, overlap=0.3, every=4, steps=100)))
+    simulate: SimConfig = field(default_factory=_section(SimConfig, "simulate"))
+    unseen: SimConfig = field(default_factory=_section(SimConfig, "unseen"))
+    pseudo_label: PseudoLabelConfig = field(default_factory=_section(PseudoLabelConfig, "pseudo_label"))
+    pretrain: PretrainSegConfig = field(default_factory=_section(PretrainSegConfig, "pretrain"))
     train: TrainConfig = field(default_factory=_train_defaults)
-    evaluate: EvalConfig = field(default_factory=EvalConfig)
-    opa_minutes: float = option(7.0, "wall-time budget of OPA's joint training")
-    oracle_minutes: float = option(3.0, "wall-time budget of opa-oracle")
-    nofactor_minutes: float = option(1.0, "wall-time budget of nofactor and of nofactor-gt each")
-    baselines: str = option("opa-oracle,nofactor,nofactor-gt", "baselines trained beside OPA (comma-separated)")
-    ceilings: str = option("gt-shift,gt-shift-fill", "ceilings scored beside them (they read the true future: "
+    evaluate: EvalConfig = field(default_factory=_section(EvalConfig, "evaluate"))
+    opa_minutes: float = option(_QS["opa_minutes"], "wall-time budget of OPA's joint training")
+    oracle_minutes: float = option(_QS["oracle_minutes"], "wall-time budget of opa-oracle")
+    # Not OPA's 7 minutes: three baselines at 7 minutes would add 18 to a total measured at 24-27 minutes on a
+    # 2-core CPU, past the 30. They get equal smaller budgets instead (quickstart.yaml: 1 minute each, simvp's
+    # adding about 1 to the total).
+    nofactor_minutes: float = option(_QS["nofactor_minutes"], "wall-time budget of nofactor and of nofactor-gt each")
+    simvp_minutes: float = option(_QS["simvp_minutes"], "wall-time budget of simvp (as nofactor's: OPA's would not fit the 30 minutes)")
+    baselines: str = option(_QS["baselines"], "baselines trained beside OPA (comma-separated)")
+    ceilings: str = option(_QS["ceilings"], "ceilings scored beside them (they read the true future: "
                                                     "what moving object pixels could buy at best; empty: none)")
-    pseudo_label_viz: int = option(6, "Fig. 4 figures of the pseudo labels")
+    pseudo_label_viz: int = option(_QS["pseudo_label_viz"], "Fig. 4 figures of the pseudo labels")
 
 
 def _stage(log: Callable[[str], None], i: int, n: int, name: str, t0: float) -> None:
@@ -155,7 +148,7 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
         timed("pretrain_seg", lambda: pretrain_segmenter(data, seg_out, cfg.pretrain, log=log))
 
     minutes = {"opa": cfg.opa_minutes, "opa-oracle": cfg.oracle_minutes,
-               "nofactor": cfg.nofactor_minutes, "nofactor-gt": cfg.nofactor_minutes}
+               "nofactor": cfg.nofactor_minutes, "nofactor-gt": cfg.nofactor_minutes, "simvp": cfg.simvp_minutes}
     trained_now = False
     for i, method in enumerate(methods):
         run = runs / method

@@ -16,7 +16,7 @@ from opa.model import OPA, ModelConfig
 from opa.nofactor import NoFactor, NoFactorConfig
 from opa.precision import bf16_native, resolve_precision
 from opa.segmenter import SegmenterConfig
-from opa.training.cache import CacheConfig
+from opa.simvp import SimVP, SimVPConfig
 
 
 @dataclass
@@ -132,6 +132,24 @@ class OptimConfig:
 
 
 @dataclass
+class CacheConfig:
+    """What the staged schedule caches of the segmenter's outputs (``staged.cache``; built by
+    ``opa.training.cache``, which re-exports it)."""
+
+    every: int | None = option(None, "cache every k-th frame of a video (clip starts and strides must be multiples "
+                                     "of k); unset: the largest k the training and validation clips allow")
+    batch_size: int = option(16, "frames per segmenter pass while caching")
+    splits: tuple[str, ...] = option(("train", "val"), "splits cached (stage 1 trains on the first, validates on the second)")
+    max_share: float | None = option(
+        None, "caching stops after this share of max_minutes (at the end of a video), and the cached stages train "
+        "on the videos cached by then; a later run with the same segmenter goes on caching. Unset: cache all")
+    bf16: bool | Literal["auto"] = option(
+        False, "run the segmenter under bfloat16 autocast while caching: about 2.5 x faster on a CPU with bf16 "
+        "units (bench/segmenter.py), slower on one without; auto: where the machine has them. The cached arrays "
+        "stay float32/float16")
+
+
+@dataclass
 class StagedConfig:
     """The staged schedule on the segmenter's outputs computed once (the cache): the dynamics stage trains D
     alone on them, stage 1 trains D and G on them, stage 2 is joint."""
@@ -164,20 +182,22 @@ class StagedConfig:
             raise ValueError(f"staged.epoch_steps must be positive, got {self.epoch_steps}")
 
 
-METHODS = ("opa", "opa-oracle", "nofactor", "nofactor-gt")
+METHODS = ("opa", "opa-oracle", "nofactor", "nofactor-gt", "simvp")
 
 
 @dataclass
 class TrainConfig(RunConfig):
-    method: Literal["opa", "opa-oracle", "nofactor", "nofactor-gt"] = option(
+    method: Literal["opa", "opa-oracle", "nofactor", "nofactor-gt", "simvp"] = option(
         "opa", "what is trained: OPA, OPA on ground-truth objects (the upper bound needing annotations), "
-        "the no-factor baseline, or no-factor given the input frame's ground-truth boxes")
+        "the no-factor baseline, no-factor given the input frame's ground-truth boxes, or simvp (a SimVP-style "
+        "pixel predictor, Gao et al. 2022). nofactor checkpoints from before its residual decoder do not load")
     schedule: Literal["staged", "joint"] = option(
         "staged", "staged: D and G first learn on the segmenter's cached outputs (thousands of cheap steps), then "
         "joint training (staged.*); joint: the paper's schedule, every step through Mask R-CNN")
     staged: StagedConfig = field(default_factory=StagedConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     nofactor: NoFactorConfig = field(default_factory=NoFactorConfig)
+    simvp: SimVPConfig = field(default_factory=SimVPConfig)
     clips: ClipConfig = field(default_factory=lambda: ClipConfig(starts="random"))
     val_clips: ClipConfig = field(default_factory=ClipConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -210,10 +230,13 @@ def uses_ground_truth(cfg: TrainConfig) -> bool:
     return cfg.method in ("opa-oracle", "nofactor-gt")
 
 
-def build_model(cfg: TrainConfig, load_init: bool = True) -> OPA | NoFactor:
+def build_model(cfg: TrainConfig, load_init: bool = True) -> OPA | NoFactor | SimVP:
     """The network ``cfg.method`` names; each has ``rollout(image, steps, gt)`` and ``losses(frames, targets, gt)``."""
     if uses_segmenter(cfg):
-        model: OPA | NoFactor = OPA(cfg.model, oracle=cfg.method == "opa-oracle", load_init=load_init)
+        model: OPA | NoFactor | SimVP = OPA(cfg.model, oracle=cfg.method == "opa-oracle", load_init=load_init)
+    elif cfg.method == "simvp":
+        # It reads the clips' context frames and is built for their horizon K (it predicts on past K recursively).
+        model = SimVP(cfg.simvp, cfg.clips.size, context=cfg.clips.context, horizon=cfg.clips.horizon)
     else:
         model = NoFactor(cfg.nofactor, cfg.clips.size, with_boxes=cfg.method == "nofactor-gt")
     model.method = cfg.method  # type: ignore[assignment]

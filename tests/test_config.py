@@ -91,3 +91,4 @@ def test_shipped_run_configs_load_with_what_they_promise(name):
         assert cfg.schedule == "staged" and cfg.precision == "auto" and cfg.max_minutes == 15
     if name == "quickstart.yaml":  # every stage has a wall-time bound, pre-training included
         assert cfg.pretrain.max_minutes and cfg.opa_minutes and cfg.oracle_minutes and cfg.nofactor_minutes
+        assert cfg.simvp_minutes == cfg.nofactor_minutes and "simvp" in cfg.baselines  # equal baseline budgets

@@ -26,11 +26,11 @@ def test_quickstart_runs_every_stage_then_skips_them(tmp_path, capsys):
     assert main(["quickstart", "--out", str(out), *TINY]) == 0
     first = capsys.readouterr()
     for stage in ("simulate", "pseudo-label", "pre-train the segmenter", "train opa ", "train opa-oracle",
-                  "train nofactor ", "train nofactor-gt", "evaluate", "report"):
+                  "train nofactor ", "train nofactor-gt", "train simvp", "evaluate", "report"):
         assert stage in first.err, stage
     for ev in ("eval-test", "eval-unseen"):  # the training look's test split, and a look never trained on
         report = json.loads((out / "runs" / "opa" / ev / "metrics.json").read_text())
-        assert list(report["models"]) == ["opa", "copy-last", "opa-oracle", "nofactor", "nofactor-gt",
+        assert list(report["models"]) == ["opa", "copy-last", "opa-oracle", "nofactor", "nofactor-gt", "simvp",
                                           "gt-shift", "gt-shift-fill"]
     assert json.loads((out / "data-unseen" / "manifest.json").read_text())["videos"][0]["name"].startswith("blocks-unseen")
     assert (out / "runs" / "opa" / "cache").is_dir()  # OPA trained staged
@@ -42,5 +42,5 @@ def test_quickstart_runs_every_stage_then_skips_them(tmp_path, capsys):
 
     assert main(["quickstart", "--out", str(out), *TINY]) == 0
     again = capsys.readouterr().err
-    assert again.count("done already") == 7  # segmenter, four trainings, two evaluations
+    assert again.count("done already") == 8  # segmenter, five trainings, two evaluations
     assert "already complete" in again  # simulation resumed, nothing re-rendered

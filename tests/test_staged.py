@@ -185,6 +185,7 @@ def _stopped_and_resumed_equals(data: Path, seg: Path, cfg: TrainConfig, tmp_pat
 
 
 @pytest.mark.parametrize("method,extra", [("opa", ()), ("opa-oracle", ()), ("nofactor", ()), ("nofactor-gt", ()),
+                                          ("simvp", ()),
                                           ("opa", ("model.dynamics.velocity=true",))])
 def test_every_method_trains_under_bf16(tiny_labels, segmenter_run, tmp_path, method, extra):
     # configs/cpu.yaml trains under bf16 autocast: D's bf16 outputs meet float32 targets in both stages.

@@ -36,9 +36,9 @@ import hashlib
 import json
 import shutil
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -46,30 +46,15 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from opa import config as config_lib
-from opa.config import option
 from opa.data import store
 from opa.data.clips import ClipConfig, clip_indices, draw_start, gt_at_frames, resize_frame, valid_starts
-from opa.dynamics import cxcywh_to_xyxy
+from opa.boxes import cxcywh_to_xyxy
 from opa.io import atomic_write_json, read_json
 from opa.model import OPA, FrameObjects, patch_mask
 from opa.precision import bf16_native
+from opa.run_config import CacheConfig  # the settings live with the run configs (``staged.cache``)
 
 _ARRAYS = ("frames", "boxes", "scores", "count", "masks", "feats")
-
-
-@dataclass
-class CacheConfig:
-    every: int | None = option(None, "cache every k-th frame of a video (clip starts and strides must be multiples "
-                                     "of k); unset: the largest k the training and validation clips allow")
-    batch_size: int = option(16, "frames per segmenter pass while caching")
-    splits: tuple[str, ...] = option(("train", "val"), "splits cached (stage 1 trains on the first, validates on the second)")
-    max_share: float | None = option(
-        None, "caching stops after this share of max_minutes (at the end of a video), and the cached stages train "
-        "on the videos cached by then; a later run with the same segmenter goes on caching. Unset: cache all")
-    bf16: bool | Literal["auto"] = option(
-        False, "run the segmenter under bfloat16 autocast while caching: about 2.5 x faster on a CPU with bf16 "
-        "units (bench/segmenter.py), slower on one without; auto: where the machine has them. The cached arrays "
-        "stay float32/float16")
 
 
 def cache_key(model: OPA, manifest: Path, cfg: CacheConfig) -> str:

@@ -34,6 +34,7 @@ from opa.io import atomic_torch_save, atomic_write_bytes, atomic_write_json, rea
 from opa.run_config import PretrainSegConfig, with_machine_precision  # noqa: F401 (PretrainSegConfig re-exported)
 from opa.segmenter import Segmenter, build_segmenter
 from opa.training.checkpoint_io import AtomicCheckpointIO
+from opa.training.lightning_log import lightning_log
 from opa.viz import grid, overlay, write_index
 
 
@@ -230,19 +231,21 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     if cfg.curve_every and gt is not None:
         callbacks.append(APCurve(out / "ap_curve.json", root, gt, cfg.curve_every, cfg.curve_frames, size,
                                  cfg.precision))
-    trainer = L.Trainer(
-        max_steps=cfg.steps, max_time={"seconds": cfg.max_minutes * 60} if cfg.max_minutes else None,
-        accelerator=cfg.accelerator, devices=cfg.devices, precision=cfg.precision,
-        callbacks=callbacks, logger=L.pytorch.loggers.CSVLogger(out, name="logs"),  # a new version per session
-        val_check_interval=min(cfg.val_every, len(train_loader)) if val_loader is not None else None,
-        check_val_every_n_epoch=None if val_loader is not None else 1,
-        limit_val_batches=25, log_every_n_steps=min(10, cfg.steps), enable_model_summary=False,
-        num_sanity_val_steps=0, default_root_dir=out, gradient_clip_val=cfg.grad_clip or None,
-        plugins=[AtomicCheckpointIO()],  # a kill mid-write never leaves a half-written checkpoint
-    )
-    if resuming:
-        log(f"{last}: resuming from step {torch.load(last, map_location='cpu', weights_only=False)['global_step']}")
-    trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resuming else None)
+    # Lightning's accelerator lines, tips and internal warnings go to OUT/logs/lightning.log, not the terminal.
+    with lightning_log(out / "logs" / "lightning.log"):
+        trainer = L.Trainer(
+            max_steps=cfg.steps, max_time={"seconds": cfg.max_minutes * 60} if cfg.max_minutes else None,
+            accelerator=cfg.accelerator, devices=cfg.devices, precision=cfg.precision,
+            callbacks=callbacks, logger=L.pytorch.loggers.CSVLogger(out, name="logs"),  # a new version per session
+            val_check_interval=min(cfg.val_every, len(train_loader)) if val_loader is not None else None,
+            check_val_every_n_epoch=None if val_loader is not None else 1,
+            limit_val_batches=25, log_every_n_steps=min(10, cfg.steps), enable_model_summary=False,
+            num_sanity_val_steps=0, default_root_dir=out, gradient_clip_val=cfg.grad_clip or None,
+            plugins=[AtomicCheckpointIO()],  # a kill mid-write never leaves a half-written checkpoint
+        )
+        if resuming:
+            log(f"{last}: resuming from step {torch.load(last, map_location='cpu', weights_only=False)['global_step']}")
+        trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resuming else None)
     report["steps"] = trainer.global_step
     if cfg.max_minutes and trainer.global_step < cfg.steps:
         log(f"{out}: its {cfg.max_minutes:.1f} min were spent at step {trainer.global_step} of {cfg.steps}")

@@ -29,6 +29,7 @@ from opa.run_config import (METHODS, OptimConfig, PretrainSegConfig, StagedConfi
                             build_model, uses_ground_truth, uses_segmenter, with_machine_precision)
 from opa.training.cache import CachedClips, build_cache, frame_objects
 from opa.training.checkpoint_io import AtomicCheckpointIO
+from opa.training.lightning_log import lightning_log
 from opa.training.pretrain_seg import label_file, pretrain_segmenter, warn_without_masks
 from opa.viz import grid, to_uint8
 
@@ -243,7 +244,9 @@ class OPAModule(L.LightningModule):
     def configure_optimizers(self):
         oc = self.cfg.optim
         if not isinstance(self.model, OPA):
-            groups = [{"params": list(self.model.parameters()), "lr": oc.lr_dynamics, "name": "nofactor"}]
+            # The pixel baselines: one group, no-factor's at D's learning rate, simvp's at its own.
+            lr = self.cfg.simvp.lr if self.cfg.method == "simvp" else oc.lr_dynamics
+            groups = [{"params": list(self.model.parameters()), "lr": lr, "name": self.cfg.method}]
         else:
             groups = [
                 {"params": list(self.model.dynamics.parameters()), "lr": oc.lr_dynamics, "name": "dynamics"},
@@ -413,19 +416,21 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     except ModuleNotFoundError:
         log("tensorboard is not installed: logging to CSV only")
     staged = module.stage < 2 or (resuming and is_staged(cfg))
-    trainer = L.Trainer(
-        # Stage 2 counts its own epochs (on_train_epoch_end); stage 1 is bounded by its budget.
-        max_epochs=-1 if staged else cfg.max_epochs, max_steps=cfg.max_steps,
-        max_time={"seconds": max(max_seconds, 1.0)} if max_seconds is not None else None,
-        accelerator=cfg.accelerator, devices=cfg.devices, strategy=cfg.strategy, precision=cfg.precision,
-        callbacks=callbacks, logger=loggers, log_every_n_steps=1 if len(train_loader) < 10 else 10,
-        num_sanity_val_steps=0, reload_dataloaders_every_n_epochs=1,
-        enable_model_summary=False, default_root_dir=out, use_distributed_sampler=cfg.devices > 1,
-        plugins=[AtomicCheckpointIO()],  # a kill mid-write never leaves a half-written checkpoint
-    )
-    if resuming:
-        log(f"{last}: resuming")
-    trainer.fit(module, ckpt_path=str(last) if resuming else None)
+    # Lightning's accelerator lines, tips and internal warnings go to OUT/logs/lightning.log, not the terminal.
+    with lightning_log(out / "logs" / "lightning.log"):
+        trainer = L.Trainer(
+            # Stage 2 counts its own epochs (on_train_epoch_end); stage 1 is bounded by its budget.
+            max_epochs=-1 if staged else cfg.max_epochs, max_steps=cfg.max_steps,
+            max_time={"seconds": max(max_seconds, 1.0)} if max_seconds is not None else None,
+            accelerator=cfg.accelerator, devices=cfg.devices, strategy=cfg.strategy, precision=cfg.precision,
+            callbacks=callbacks, logger=loggers, log_every_n_steps=1 if len(train_loader) < 10 else 10,
+            num_sanity_val_steps=0, reload_dataloaders_every_n_epochs=1,
+            enable_model_summary=False, default_root_dir=out, use_distributed_sampler=cfg.devices > 1,
+            plugins=[AtomicCheckpointIO()],  # a kill mid-write never leaves a half-written checkpoint
+        )
+        if resuming:
+            log(f"{last}: resuming")
+        trainer.fit(module, ckpt_path=str(last) if resuming else None)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
     best = next((c for c in callbacks if getattr(c, "monitor", None) == "val/mse"), None)
     if best is not None and best.best_model_score is not None:

@@ -24,38 +24,32 @@ model:
   # it beats copy-last at every step in 15 minutes; features alone lose at step 1.
   # F corrects a 56 px crop of the object (a 14 px one blurs it before it moves), the refiner leaves the
   # copied background alone, and G copies from the last real frame: measured on the quickstart's data
-  # (README), each lowered MSE / copy-last on the look training never saw.
+  # (docs/results.md), each lowered MSE / copy-last on the look training never saw.
   generator: {hourglass_features: 32, hourglass_depth: 2, appearance: features+pixels, pixel_size: 56,
               refine_background: false}
   copy_from: input
   # Detections under 0.9 are not entities: where the segmenter is unsure (a look it never saw) the frame
   # is copied instead of painted over. Chosen on the quickstart's test sets and checked on a fresh
-  # unseen-look set (seed 2000): MSE / copy-last 0.977 -> 0.927 there (README).
+  # unseen-look set (seed 2000): MSE / copy-last 0.977 -> 0.927 there (docs/results.md).
   min_score: 0.9
   entities: 6
   association: nearest
   # con_box 100 (8 x the authors' 12.5 in our units, configs/paper.yaml): at 1.0 D learned no motion at all
   # (zeroing its box output changed nothing); at 100, 15 min on hard200 take MSE / copy-last 0.952 -> 0.904
-  # on hard200's test split and 0.931 -> 0.854 on the unseen look (README).
+  # on hard200's test split and 0.931 -> 0.854 on the unseen look (docs/results.md).
   loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 100.0, con_patch: 0.01, seg_frames: first}
+# --model simvp (opa/simvp.py, after Gao et al. 2022): sized for a 2-core CPU, 0.64 M weights (the paper's
+# Moving MNIST model has hid_S 64, hid_T 256, N_T 8). bench/train_step.py --config configs/cpu.yaml --steps 15
+# method=simvp: 0.28 s/step at batch 4, 112 px, float32, 2 threads (nofactor: 0.07 s; OPA's stage 1: 1.14 s),
+# so about 3200 steps in max_minutes 15. Doubling temporal or spatial made it 2-3 x slower.
+simvp: {spatial: 16, temporal: 64, spatial_layers: 4, translator_layers: 3, kernels: [3, 5, 7, 11], groups: 4,
+        lr: 0.001}
 clips: {size: 112, starts: random, stride: 2, context: 1, horizon: 3}
 val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
 optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99}
-# Without --segmenter, the segmenter is pre-trained first with configs/pretrain-seg-cpu.yaml's settings.
-pretrain:
-  segmenter: {backbone: resnet18, init: none, image_size: 112, roi_sampling: 1}
-  precision: auto
-  steps: 600
-  batch_size: 4
-  optimizer: adam
-  lr: 0.0003
-  warmup_steps: 50
-  val_every: 250
-  eval_every: 4
-  viz: 6
-  curve_every: 150
-  rounds: 2
-  self_train: {score: 0.8, overlap: 0.3, every: 2, steps: 250}
+# Without --segmenter, the segmenter is pre-trained first with configs/pretrain-seg-cpu.yaml's settings
+# (read from that file: one copy of them).
+pretrain: {include: pretrain-seg-cpu.yaml}
 max_epochs: 200
 max_minutes: 15
 batch_size: 4

@@ -1,0 +1,86 @@
+"""One source of defaults: the presets ship in the package, and the quickstart reads the CPU presets rather than a
+hand copy of them (so the two cannot drift)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from opa import config as config_lib
+from opa.config import PRESETS, ConfigError
+from opa.quickstart import QuickstartConfig
+from opa.run_config import PretrainSegConfig, TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _differ(a: dict, b: dict, prefix: str = "") -> set[str]:
+    """The dotted keys whose values differ between two config dicts."""
+    out = set()
+    for k in set(a) | set(b):
+        if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
+            out |= _differ(a[k], b[k], f"{prefix}{k}.")
+        elif a.get(k) != b.get(k):
+            out.add(prefix + k)
+    return out
+
+
+def test_the_quickstarts_training_is_the_cpu_config():
+    quick = config_lib.to_dict(QuickstartConfig().train)
+    cpu = config_lib.to_dict(config_lib.load(TrainConfig, ROOT / "configs" / "cpu.yaml"))
+    # Only what the quickstart sets itself: the CPU, a budget per method (*_minutes), and no pre-training section
+    # (it pre-trains in its own stage and always hands train the segmenter).
+    assert {k.split(".")[0] for k in _differ(quick, cpu)} <= {"accelerator", "max_minutes", "pretrain"}
+    assert quick["accelerator"] == "cpu" and quick["max_minutes"] is None
+    assert quick["model"] == cpu["model"] and quick["staged"] == cpu["staged"] and quick["clips"] == cpu["clips"]
+
+
+def test_the_quickstarts_pretraining_is_the_cpu_pretraining_with_fewer_steps():
+    quick = config_lib.to_dict(QuickstartConfig().pretrain)
+    seg_cpu = config_lib.to_dict(config_lib.load(PretrainSegConfig, ROOT / "configs" / "pretrain-seg-cpu.yaml"))
+    raw = yaml.safe_load((PRESETS / "quickstart.yaml").read_text())["pretrain"]
+    assert raw["include"] == "pretrain-seg-cpu.yaml"
+    # Every difference is one written in quickstart.yaml's pretrain section; nothing else is a copy.
+    written = {f"{k}.{kk}" if isinstance(v, dict) else k for k, v in raw.items() if k != "include"
+               for kk in (v if isinstance(v, dict) else [None])}
+    assert _differ(quick, seg_cpu) <= written
+    assert quick["segmenter"] == seg_cpu["segmenter"] and quick["max_minutes"] == 7.5
+
+
+def test_the_cpu_configs_agree_with_each_other():
+    cpu = config_lib.load(TrainConfig, ROOT / "configs" / "cpu.yaml")
+    seg_cpu = config_lib.load(PretrainSegConfig, ROOT / "configs" / "pretrain-seg-cpu.yaml")
+    assert cpu.pretrain == seg_cpu  # cpu.yaml includes it rather than repeating it
+    assert cpu.model.segmenter == seg_cpu.segmenter  # OPA's segmenter is the one pre-training trains
+
+
+def test_the_quickstart_file_is_the_quickstarts_defaults():
+    assert config_lib.load(QuickstartConfig, ROOT / "configs" / "quickstart.yaml") == QuickstartConfig()
+
+
+def test_presets_ship_in_the_package_and_are_found_by_name(tmp_path, monkeypatch):
+    assert (ROOT / "configs").resolve() == PRESETS  # the repository's configs/ is the package's
+    assert PRESETS.parent == Path(config_lib.__file__).resolve().parent
+    assert 'opa = ["configs/*.yaml"]' in (ROOT / "pyproject.toml").read_text()  # package data
+    monkeypatch.chdir(tmp_path)  # as an installed opa, away from the repository
+    assert config_lib.load(TrainConfig, "cpu.yaml") == config_lib.load(TrainConfig, PRESETS / "cpu.yaml")
+    with pytest.raises(ConfigError, match="not found"):
+        config_lib.load(TrainConfig, "no-such-preset.yaml")
+
+
+def test_include_comes_first_and_the_including_keys_override(tmp_path):
+    (tmp_path / "base.yaml").write_text("steps: 10\nlr: 0.5\nself_train: {score: 0.9, every: 3}\n")
+    (tmp_path / "mine.yaml").write_text("include: base.yaml\nsteps: 20\nself_train: {every: 5}\n")
+    cfg = config_lib.load(PretrainSegConfig, tmp_path / "mine.yaml")
+    assert (cfg.steps, cfg.lr, cfg.self_train.score, cfg.self_train.every) == (20, 0.5, 0.9, 5)
+    # A section may include a file, and a name not beside the file is looked up among the presets.
+    (tmp_path / "train.yaml").write_text("pretrain: {include: pretrain-seg-cpu.yaml, steps: 7}\n")
+    cfg = config_lib.load(TrainConfig, tmp_path / "train.yaml")
+    assert cfg.pretrain.steps == 7 and cfg.pretrain.segmenter.backbone == "resnet18"
+    (tmp_path / "loop.yaml").write_text("include: loop.yaml\n")
+    with pytest.raises(ConfigError, match="includes itself"):
+        config_lib.load(TrainConfig, tmp_path / "loop.yaml")
+    (tmp_path / "lost.yaml").write_text("include: nowhere.yaml\n")
+    with pytest.raises(ConfigError, match="nowhere.yaml: no such file"):
+        config_lib.load(TrainConfig, tmp_path / "lost.yaml")

@@ -51,10 +51,13 @@ class GeneratorConfig:
     pixel_size: int = option(
         0, "features+pixels: the resolution of the pixel crop F corrects and G pastes; 0 = the patch size (14). "
         "A 14 px patch pasted into a 50 px box is a blur before anything moves: 56 keeps the object's detail")
-    mask_edges: Literal["none", "guided"] = option(
-        "none", "warp: the input masks (the 14 px patch masks pasted at their boxes, soft over 2-4 px) sharpened "
-        "on the frame's own edges by a guided filter (He et al. 2010) before they move, so a pasted edge follows "
-        "the object's outline")
+    mask_edges: Literal["none", "guided", "footprint", "guided+footprint"] = option(
+        "none", "warp: what is done to the input masks (the 14 px patch masks pasted at their boxes, soft over "
+        "2-4 px) before they move. guided: sharpened on the frame's own edges by a guided filter (He et al. "
+        "2010), so a pasted edge follows the object's outline; footprint: made binary (> 0.5) and grown by "
+        "footprint_grow px, so an object takes its anti-aliased edge along and the hole it leaves is whole (a "
+        "soft mask leaves part of the old edge behind, a ghost outline); guided+footprint: both, in that order")
+    footprint_grow: int = option(1, "mask_edges footprint: pixels the binary mask grows by")
     guided_radius: int = option(2, "mask_edges guided: the filter's window radius in pixels")
     guided_eps: float = option(1e-3, "mask_edges guided: its regulariser (intensity variance below it is smoothed)")
     fill: Literal["psi", "inpaint", "inpaint+psi"] = option(
@@ -222,9 +225,12 @@ class Generator(nn.Module):
         v = valid.float()[:, :, None, None, None]
         m_seg = paste(seg_masks.flatten(0, 1)[:, None], seg_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
         if self.warps:
-            if self.cfg.mask_edges == "guided":
+            if self.cfg.mask_edges.startswith("guided"):
                 gray = image.float().mean(1, keepdim=True)
                 m_seg = guided_filter(gray, m_seg[:, :, 0], self.cfg.guided_radius, self.cfg.guided_eps)[:, :, None] * v
+            if self.cfg.mask_edges.endswith("footprint"):
+                k = 2 * self.cfg.footprint_grow + 1
+                m_seg = F.max_pool2d((m_seg[:, :, 0] > 0.5).float(), k, stride=1, padding=k // 2)[:, :, None] * v
             frame = image.float()[:, None].expand(-1, n, -1, -1, -1)
             moved = warp(torch.cat([frame, m_seg], 2), seg_boxes, dyn_boxes)  # one resampling of both
             correction = self.to_pixels.correction(dyn_feats.flatten(0, 1), crop(image, seg_boxes, p).float())

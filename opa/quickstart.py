@@ -81,8 +81,11 @@ class QuickstartConfig:
     pseudo_label_viz: int = option(_QS["pseudo_label_viz"], "Fig. 4 figures of the pseudo labels")
 
 
-def _stage(log: Callable[[str], None], i: int, n: int, name: str, t0: float) -> None:
-    log(f"[{i}/{n}] {name} (at {(time.perf_counter() - t0) / 60:.1f} min)")
+def _stage(log: Callable[[str], None], i: int, n: int, name: str, t0: float, bounded_left: float = 0.0) -> None:
+    """One line per stage: its number, what it does, the minutes spent and, while any remain, the time bounds
+    of the stages from this one on (pre-training and each training; the rest took ~3.5 min here)."""
+    left = f"; time-bounded stages from here: {bounded_left:g} min" if bounded_left > 0 else ""
+    log(f"[{i}/{n}] {name} (at {(time.perf_counter() - t0) / 60:.1f} min{left})")
 
 
 def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callable[[str], None] = print
@@ -129,10 +132,15 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
 
     started = time.strftime("%Y-%m-%dT%H:%M:%S")
 
-    _stage(log, 1, n_stages, f"simulate {cfg.simulate.videos} videos -> {data}", t0)
+    minutes = {"opa": cfg.opa_minutes, "opa-oracle": cfg.oracle_minutes,
+               "nofactor": cfg.nofactor_minutes, "nofactor-gt": cfg.nofactor_minutes, "simvp": cfg.simvp_minutes}
+    train_left = [sum(minutes[m] for m in methods[i:]) for i in range(len(methods))]
+    bounded = (cfg.pretrain.max_minutes or 0.0) + train_left[0]
+
+    _stage(log, 1, n_stages, f"simulate {cfg.simulate.videos} videos -> {data}", t0, bounded)
     timed("simulate", lambda: simulate(cfg.simulate, data, log=log))
 
-    _stage(log, 2, n_stages, "pseudo-label from optical flow", t0)
+    _stage(log, 2, n_stages, "pseudo-label from optical flow", t0, bounded)
     labelled = timed("pseudo_label", lambda: label_dataset(data, cfg.pseudo_label, log=lambda m: None,
                                                             viz=cfg.pseudo_label_viz))
     quality = {k: v for k, v in labelled["quality"].items() if v is not None}
@@ -141,18 +149,17 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
 
     seg_out = runs / "pretrain-seg"
     budget = f", at most {cfg.pretrain.max_minutes:g} min" if cfg.pretrain.max_minutes else ""
-    _stage(log, 3, n_stages, f"pre-train the segmenter ({cfg.pretrain.steps} steps{budget}) -> {seg_out}", t0)
+    _stage(log, 3, n_stages, f"pre-train the segmenter ({cfg.pretrain.steps} steps{budget}) -> {seg_out}", t0,
+           bounded)
     if (seg_out / "segmenter.pt").is_file():
         log(f"{seg_out / 'segmenter.pt'}: done already")
     else:
         timed("pretrain_seg", lambda: pretrain_segmenter(data, seg_out, cfg.pretrain, log=log))
 
-    minutes = {"opa": cfg.opa_minutes, "opa-oracle": cfg.oracle_minutes,
-               "nofactor": cfg.nofactor_minutes, "nofactor-gt": cfg.nofactor_minutes, "simvp": cfg.simvp_minutes}
     trained_now = False
     for i, method in enumerate(methods):
         run = runs / method
-        _stage(log, 4 + i, n_stages, f"train {method} ({minutes[method]:g} min) -> {run}", t0)
+        _stage(log, 4 + i, n_stages, f"train {method} ({minutes[method]:g} min) -> {run}", t0, train_left[i])
         info = read_json(run / "run.json") if (run / "run.json").is_file() else {}
         if info.get("finished"):
             log(f"{run}: done already")

@@ -43,7 +43,7 @@ def test_warp_scales_about_the_box_and_has_box_gradient():
 
 
 @pytest.mark.parametrize("fill", ["psi", "inpaint", "inpaint+psi"])
-@pytest.mark.parametrize("edges", ["none", "guided"])
+@pytest.mark.parametrize("edges", ["none", "guided", "footprint", "guided+footprint"])
 def test_an_untrained_warping_g_with_the_boxes_held_returns_the_input_frame_exactly(fill, edges):
     g = Generator(GeneratorConfig(feature_channels=8, appearance="warp", fill=fill, mask_edges=edges))
     torch.manual_seed(0)
@@ -72,6 +72,22 @@ def test_an_object_moved_by_whole_pixels_arrives_intact_and_inpainting_fills_whe
     assert hole[0].max() < 0.15 and (hole[2] - ramp).abs().max() < 0.1
     # Pixels far from the square are the input's own.
     assert torch.equal(pred[:, :, 26:], image[0, :, :, 26:])
+
+
+def test_a_footprint_mask_leaves_no_ghost_of_the_old_edge():
+    image, box, _ = _square_scene()
+    soft = torch.zeros(1, 1, 14, 14)
+    soft[..., 1:13, 1:13] = 0.3  # the soft rim a 14 px patch mask has
+    soft[..., 2:12, 2:12] = 1.0
+    moved = box.clone()
+    moved[..., 1] += 12 / 32  # clear of where it was
+    red = {}
+    for edges in ("none", "footprint"):
+        g = Generator(GeneratorConfig(feature_channels=8, appearance="warp", fill="inpaint", refine=False,
+                                      mask_edges=edges))
+        out = g(image, box, soft, moved, torch.randn(1, 1, 8, 14, 14), soft, torch.tensor([[True]]))
+        red[edges] = out["I_hat"][0, 0, 6:18, 6:18].max()  # where the square was
+    assert red["none"] > 0.3 and red["footprint"] < 0.15
 
 
 def test_psi_fill_against_inpainting_on_the_same_hole():

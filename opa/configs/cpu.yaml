@@ -20,12 +20,14 @@ model:
   # roi_sampling 1: as configs/pretrain-seg-cpu.yaml trains it (one RoIAlign sample per bin).
   segmenter: {backbone: resnet18, init: none, image_size: 112, roi_sampling: 1}
   dynamics: {latent: 64, hidden: 64, layers: 4}
-  # F also sees the input pixels under each box (a residual on them): measured on 200 videos,
-  # it beats copy-last at every step in 15 minutes; features alone lose at step 1.
-  # F corrects a 56 px crop of the object (a 14 px one blurs it before it moves), the refiner leaves the
-  # copied background alone, and G copies from the last real frame: measured on the quickstart's data
-  # (docs/results.md), each lowered MSE / copy-last on the look training never saw.
-  generator: {hourglass_features: 32, hourglass_depth: 2, appearance: features+pixels, pixel_size: 56,
+  # Each object and its mask are drawn straight from the last real frame by one warp from its box to the
+  # predicted one (appearance warp; F's correction on top), the masks sharpened on the frame's edges (guided)
+  # and what objects uncover inpainted by OpenCV (fill inpaint); the refiner leaves the copied background
+  # alone. Against the previous G (features+pixels, a 56 px crop, Psi) on the quickstart's data and segmenter,
+  # 7 min each (docs/results.md, "Sharp frames"): OPA's MSE / copy-last 1.030 -> 1.011 own test and
+  # 0.974 -> 0.913 on the unseen look, step 1 1.028 -> 0.964 and 0.978 -> 0.960; the oracle's 1.021 -> 0.876
+  # and 0.964 -> 0.837 in 3 min.
+  generator: {hourglass_features: 32, hourglass_depth: 2, appearance: warp, mask_edges: guided, fill: inpaint,
               refine_background: false}
   copy_from: input
   # Detections under 0.9 are not entities: where the segmenter is unsure (a look it never saw) the frame

@@ -103,7 +103,7 @@ class FeatureToPixels(nn.Module):
             return torch.sigmoid(self.net(f))
         p = f.shape[-1]
         small = pixels if pixels.shape[-1] == p else F.interpolate(pixels, size=(p, p), mode="area")
-        correction = self.net(torch.cat([f, small], 1))
+        correction = self.correction(f, small)
         if pixels.shape[-1] != p:
             correction = F.interpolate(correction, size=pixels.shape[-2:], mode="bilinear", align_corners=False)
         return torch.sigmoid(torch.logit(pixels.clamp(1e-3, 1 - 1e-3)) + correction)

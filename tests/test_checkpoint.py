@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,7 @@ def _cfg(*overrides: str) -> TrainConfig:
 
 
 @pytest.fixture(scope="module")
-def seg_dir(tmp_path_factory) -> Path:
+def seg_dir(tmp_path_factory) -> Iterator[Path]:
     """A pre-training folder as opa pretrain-seg leaves it: segmenter.pt (random weights: nothing here needs
     a good segmenter) and a checkpoint of the pre-training in checkpoints/last.ckpt, laid out as Lightning's."""
     from opa.training.pretrain_seg import SegmenterModule
@@ -51,14 +52,16 @@ def seg_dir(tmp_path_factory) -> Path:
     torch.save({"epoch": 0, "global_step": 2, "pytorch-lightning_version": "2.6.6", "state_dict": module.state_dict(),
                 "loops": {}, "callbacks": {}, "optimizer_states": [], "lr_schedulers": [], "hparams_name": None,
                 "hyper_parameters": dict(module.hparams)}, out / "checkpoints" / "last.ckpt")
-    return out
+    yield out
+    shutil.rmtree(out, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
-def run(tiny_labels, seg_dir, tmp_path_factory) -> Path:
+def run(tiny_labels, seg_dir, tmp_path_factory) -> Iterator[Path]:
     out = tmp_path_factory.mktemp("run")
     train_quietly(tiny_labels, out, _cfg(*JOINT, "max_steps=1"), segmenter=seg_dir / "segmenter.pt")
-    return out
+    yield out
+    shutil.rmtree(out, ignore_errors=True)
 
 
 def train_quietly(*args, **kwargs):

@@ -84,6 +84,20 @@ def test_a_second_order_d_moves_by_what_it_last_moved_and_a_first_order_one_igno
         assert torch.allclose(moving, at_rest) != velocity
 
 
+def test_a_mask_only_d_moves_boxes_the_same_whatever_the_features_look_like():
+    # dynamics.inputs=mask: a new texture or light changes the RoIAlign features, never where D sends a block.
+    boxes, feats, masks = _state()
+    for inputs in ("mask", "features+mask"):
+        torch.manual_seed(2)
+        dyn = Dynamics(DynamicsConfig(feature_channels=8, inputs=inputs, interaction="attention", hidden=16, heads=4))
+        for p in dyn.parameters():
+            torch.nn.init.normal_(p, std=0.1)
+        plain = dyn(boxes, feats, masks)[0]
+        relit = dyn(boxes, 3 * feats + 1, masks)[0]
+        assert torch.equal(plain, relit) == (inputs == "mask")
+        assert not torch.allclose(dyn(boxes, feats, masks.flip(-1))[0], plain)  # the shape still counts
+
+
 def test_the_rollout_hands_d_each_step_s_motion():
     from opa.model import OPA, Entities, ModelConfig
     from opa.segmenter import SegmenterConfig

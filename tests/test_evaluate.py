@@ -5,6 +5,8 @@ import base64
 import json
 import math
 import re
+import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +132,7 @@ def test_lpips_with_local_alexnet_weights(tmp_path, monkeypatch):
 # ---- baselines and the evaluation run --------------------------------------------------
 
 @pytest.fixture(scope="module")
-def runs(tiny_labels, tmp_path_factory) -> Path:
+def runs(tiny_labels, tmp_path_factory) -> Iterator[Path]:
     """OPA and the three trained baselines, a few steps each, side by side as opa quickstart lays them out."""
     root = tmp_path_factory.mktemp("runs")
     train(tiny_labels, root / "opa", _cfg("max_steps=2"), log=QUIET)
@@ -138,7 +140,8 @@ def runs(tiny_labels, tmp_path_factory) -> Path:
     for method in ("opa-oracle", "nofactor", "nofactor-gt"):
         train(tiny_labels, root / method, _cfg("max_steps=2", f"method={method}"),
               segmenter=seg if method == "opa-oracle" else None, log=QUIET)
-    return root
+    yield root
+    shutil.rmtree(root, ignore_errors=True)
 
 
 def test_each_baseline_trains_and_predicts_frames(runs, tiny_labels):

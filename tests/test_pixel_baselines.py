@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +67,7 @@ def test_nofactor_checkpoint_from_before_the_residual_decoder_says_retrain():
 
 
 @pytest.fixture(scope="module")
-def simvp_run(tiny_sim, tmp_path_factory) -> Path:
+def simvp_run(tiny_sim, tmp_path_factory) -> Iterator[Path]:
     """simvp trained one epoch (2 steps) by `opa train --model simvp`, then resumed for a second."""
     out = tmp_path_factory.mktemp("simvp") / "simvp"
     args = ["train", str(tiny_sim), "--config", str(TINY), "--model", "simvp", "--out", str(out), "log_images=0"]
@@ -73,7 +75,8 @@ def simvp_run(tiny_sim, tmp_path_factory) -> Path:
     first = load_checkpoint(out / "checkpoints" / "last.ckpt").state_dict()
     torch.save(first, out / "first.pt")  # the weights where the first session ended
     assert main([*args, "max_epochs=2", "--resume"]) == 0
-    return out
+    yield out
+    shutil.rmtree(out.parent, ignore_errors=True)
 
 
 def test_simvp_trains_checkpoints_and_resumes(simvp_run, tiny_sim):

@@ -3,6 +3,8 @@ resumes, and a staged run moves from stage 1 to joint training with one log and 
 from __future__ import annotations
 
 import csv
+import shutil
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -28,11 +30,14 @@ def _cfg(*overrides: str) -> TrainConfig:
 
 
 @pytest.fixture(scope="module")
-def segmenter_run(tiny_labels, tmp_path_factory) -> Path:
+def segmenter_run(tiny_labels, tmp_path_factory) -> Iterator[Path]:
     """A joint run, for its pre-trained segmenter (OUT/pretrain-seg/segmenter.pt)."""
     out = tmp_path_factory.mktemp("seg_run")
     train(tiny_labels, out, _cfg("schedule=joint", "max_steps=1"), log=QUIET)
-    return out / "pretrain-seg" / "segmenter.pt"
+    for checkpoints in (out / "checkpoints", out / "pretrain-seg" / "checkpoints"):  # 760 MB the tests never read
+        shutil.rmtree(checkpoints)
+    yield out / "pretrain-seg" / "segmenter.pt"
+    shutil.rmtree(out, ignore_errors=True)
 
 
 def _model(seg: Path, oracle: bool = False) -> OPA:

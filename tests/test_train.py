@@ -1,8 +1,10 @@
 """opa train: the joint objective learns, checkpoints resume exactly, bad losses stop the run."""
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -22,11 +24,12 @@ def _cfg(*overrides: str) -> TrainConfig:
 
 
 @pytest.fixture(scope="module")
-def pretrained(tiny_labels, tmp_path_factory) -> Path:
+def pretrained(tiny_labels, tmp_path_factory) -> Iterator[Path]:
     """A run whose segmenter was pre-trained first (no --segmenter), reused by the tests below."""
     out = tmp_path_factory.mktemp("opa_run")
     train(tiny_labels, out, _cfg(), log=lambda m: None)
-    return out
+    yield out
+    shutil.rmtree(out, ignore_errors=True)
 
 
 def test_train_writes_checkpoints_logs_images_and_validates(pretrained):

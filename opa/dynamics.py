@@ -48,6 +48,10 @@ class DynamicsConfig:
         "an MLP message per pair of entities, averaged (CVP)")
     interaction_layers: int = option(2, "attention / graph: message-passing layers")
     heads: int = option(4, "attention: heads (hidden must divide by it)")
+    inputs: Literal["features+mask", "mask"] = option(
+        "features+mask", "what D's encoder reads of a patch: the RoIAlign features and the mask (the paper), or "
+        "the mask alone, so that where a block goes is read from shapes and geometry, never from its texture or "
+        "lighting: a look training never saw then changes nothing D sees but the masks")
     velocity: bool = option(
         False, "feed D each entity's last predicted centre motion (zero at the first step), so that it can "
         "accelerate: a block falling from rest moves 1 : 3 : 5 over three steps, and a D that sees only the box "
@@ -168,7 +172,7 @@ class Dynamics(nn.Module):
         super().__init__()
         self.cfg = cfg
         ch = cfg.feature_channels + 1  # features and mask
-        self.encoder = PatchEncoder(ch, cfg.latent, cfg.width, cfg.reduce)
+        self.encoder = PatchEncoder(ch if cfg.inputs == "features+mask" else 1, cfg.latent, cfg.width, cfg.reduce)
         inp = cfg.latent + 4 + (cfg.latent if cfg.interaction == "mean" else 0) + (2 if cfg.velocity else 0)
         layers: list[nn.Module] = [nn.Linear(inp, cfg.hidden), nn.ReLU()]
         for _ in range(cfg.layers):
@@ -196,7 +200,8 @@ class Dynamics(nn.Module):
         """
         b, n = boxes.shape[:2]
         p = self.cfg.patch_size
-        patch = torch.cat([feats, masks[:, :, None]], 2).flatten(0, 1)  # (B*N, C+1, P, P)
+        seen = [feats, masks[:, :, None]] if self.cfg.inputs == "features+mask" else [masks[:, :, None]]
+        patch = torch.cat(seen, 2).flatten(0, 1)  # (B*N, C+1 or 1, P, P)
         z = self.encoder(patch).view(b, n, -1)
         inputs = [z, boxes]
         alive = valid if valid is not None else torch.ones(b, n, dtype=torch.bool, device=z.device)

@@ -125,7 +125,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from opa.predict import Predictor, read_input, write_prediction
 
     image, future = read_input(args.input, args.frame, args.steps if args.truth else 0, args.stride)
-    predictor = Predictor.from_checkpoint(args.checkpoint)
+    predictor = Predictor.from_checkpoint(args.checkpoint, args.fit)
     pred = predictor.predict(image, args.steps, log=lambda m: print(m, file=sys.stderr))
     written = write_prediction(args.out, pred, future or None)
     n = sum(len(o) for o in pred.objects)
@@ -256,6 +256,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stride", type=int, default=1, help="for a video: frames between predicted steps (default 1)")
     p.add_argument("--truth", action=argparse.BooleanOptionalAction, default=True,
                    help="for a video: show the real future beside the prediction in the GIF")
+    p.add_argument("--fit", choices=("crop", "pad", "stretch"), default=None,
+                   help="how an input of another aspect ratio becomes the model's square: crop (the centre), pad "
+                        "(black bars) or stretch (squashed); default: as the model's training data was imported, "
+                        "else crop")
     p.add_argument("--out", type=Path, default=Path("prediction"), help="output folder (default prediction)")
     p.set_defaults(func=cmd_predict, overrides=[])
 

@@ -19,10 +19,12 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 import torch
+import yaml
 
-from opa.checkpoint import checkpoint_of, load_checkpoint
+from opa.checkpoint import checkpoint_of, load_checkpoint, run_dir_of
+from opa.data.fit import check_mode, describe, fit_image
 from opa.data.store import encode_mask
-from opa.io import atomic_write_json, write_image
+from opa.io import atomic_write_json, read_json, write_image
 from opa.viz import caption, grid, overlay, to_uint8, write_gif
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff"}
@@ -33,6 +35,7 @@ class Prediction:
     input: np.ndarray  # (S, S, 3) uint8, the input at model resolution
     frames: np.ndarray  # (K, S, S, 3) uint8
     objects: list[list[dict[str, Any]]] = field(default_factory=list)  # per step, per object
+    fit: str = "crop"  # how the input (and any real future shown beside it) was fitted to S x S
 
     def to_json(self) -> dict[str, Any]:
         return {"size": int(self.frames.shape[1]), "steps": [
@@ -42,19 +45,23 @@ class Prediction:
 class Predictor:
     """A trained model (``opa train``, or a file of ``opa export``) that predicts from single RGB images."""
 
-    def __init__(self, model: Any, image_size: int):
+    def __init__(self, model: Any, image_size: int, fit: str = "crop"):
         if getattr(model, "needs_gt", False):
             raise ValueError(f"{model.method} needs ground-truth boxes of the input; it cannot predict from an image")
+        check_mode(fit)
         self.model = model.eval()
         self.size = image_size
+        self.fit = fit
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path) -> "Predictor":
-        model = load_checkpoint(checkpoint_of(path))
-        return cls(model, model.image_size)
+    def from_checkpoint(cls, path: str | Path, fit: str | None = None) -> "Predictor":
+        """``fit`` unset: as the model's training data was imported (its ``import.yaml``), else crop."""
+        ckpt = checkpoint_of(path)
+        model = load_checkpoint(ckpt)
+        return cls(model, model.image_size, fit or trained_fit(ckpt) or "crop")
 
     def prepare(self, image: np.ndarray, log: Callable[[str], None] | None = None) -> np.ndarray:
-        """RGB uint8 (H, W, 3) at the model's resolution (resized bilinearly, with a message)."""
+        """RGB uint8 (H, W, 3) at the model's resolution (fitted by ``self.fit``, with a message)."""
         image = np.asarray(image)
         if image.ndim == 2:
             image = np.repeat(image[..., None], 3, -1)
@@ -71,8 +78,8 @@ class Predictor:
             raise ValueError(f"expected a uint8, uint16 or float image, got {image.dtype}")
         if image.shape[:2] != (self.size, self.size):
             if log is not None:
-                log(f"resizing the input from {image.shape[1]}x{image.shape[0]} to the model's {self.size}x{self.size}")
-            image = cv2.resize(image, (self.size, self.size), interpolation=cv2.INTER_LINEAR)
+                log(f"input: {describe(image.shape[:2], (self.size, self.size), self.fit)}, the model's size")
+            image = fit_image(image, (self.size, self.size), self.fit)
         return np.ascontiguousarray(image)
 
     @torch.no_grad()
@@ -97,7 +104,7 @@ class Predictor:
                                  "score": round(float(o["scores"][0, e]), 4),
                                  "mask": encode_mask(masks[e].cpu().numpy())})
             objects.append(step)
-        return Prediction(rgb, frames, objects)
+        return Prediction(rgb, frames, objects, self.fit)
 
 
 
@@ -149,6 +156,17 @@ def _read_video(path: Path, frame: int, future: int, stride: int) -> list[np.nda
     return [got[i] for i in sorted(got)]
 
 
+def trained_fit(checkpoint: Path) -> str | None:
+    """The ``fit`` the run's training data was imported with (run.json -> DATA/import.yaml), if it says."""
+    try:
+        data = Path(read_json(run_dir_of(checkpoint) / "run.json")["data"])
+        text = (data / "import.yaml").read_text()
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    fit = (yaml.safe_load(text) or {}).get("fit")
+    return fit if isinstance(fit, str) else None
+
+
 def write_prediction(out: str | Path, pred: Prediction, truth: list[np.ndarray] | None = None) -> list[Path]:
     """PNG per predicted frame, ``prediction.gif`` (input, then predictions; beside the real future
     when given), ``objects.png`` (boxes and masks drawn) and ``objects.json``."""
@@ -162,7 +180,7 @@ def write_prediction(out: str | Path, pred: Prediction, truth: list[np.ndarray] 
     seq = [pred.input, *pred.frames]
     if truth:
         size = pred.input.shape[0]
-        real = [pred.input] + [cv2.resize(t, (size, size), interpolation=cv2.INTER_LINEAR) for t in truth]
+        real = [pred.input] + [fit_image(t, (size, size), pred.fit) for t in truth]
         real += [real[-1]] * (len(seq) - len(real))
         seq = [grid([[caption(r, "real"), caption(p, "predicted")]]) for r, p in zip(real, seq)]
     written.append(write_gif(out / "prediction.gif", seq, fps=2))

@@ -270,7 +270,7 @@ def test_predictor_api_and_cli(runs, tiny_labels, tmp_path, capsys):
     said = []
     pred = p.predict(image, steps=3, log=said.append)
     assert pred.frames.shape == (3, 64, 64, 3) and pred.frames.dtype == np.uint8
-    assert said and "resizing" in said[0]
+    assert said and "cropping the centre 80x80 of 100x80, then 80x80 -> 64x64 (fit crop)" in said[0]  # the import's default
     assert len(pred.objects) == 3 and pred.objects[0]
     o = pred.objects[2][0]
     assert len(o["box"]) == 4 and 0 <= o["score"] <= 1 and decode_mask(o["mask"]).shape == (64, 64)

@@ -92,11 +92,11 @@ def test_every_halves_frames_and_records_indices(tmp_path):
 
 def test_clip_cutting_names_counts_and_split(tmp_path):
     src = write_mp4(tmp_path / "long.mp4", 50)
-    summary, _ = run(src, tmp_path / "ds", clip_length=12)
+    summary, _ = run(src, tmp_path / "ds", clip_length=12, split_by="video")
     assert summary["imported"] == ["long_c000", "long_c001", "long_c002", "long_c003"]  # 2 frames dropped
     ds = store.Store(tmp_path / "ds")
     assert all(r.num_frames == 12 for r in ds.videos())
-    assert len({r.split for r in ds.videos()}) == 1  # clips of one video never straddle splits
+    assert len({r.split for r in ds.videos()}) == 1  # split_by video: its clips never straddle splits
     metas = [ds.meta(n) for n in summary["imported"]]
     assert [m["clip_index"] for m in metas] == [0, 1, 2, 3]
     assert metas[1]["source_frames"] == list(range(12, 24))
@@ -210,7 +210,7 @@ def test_folder_of_frame_folders_resizes_to_first(tmp_path):
     assert summary["imported"] == ["a", "b"]
     ds = store.Store(tmp_path / "ds")
     assert ds.manifest["frame_size"] == [32, 32]
-    assert [m for m in msgs if "resiz" in m] == [f"{tmp_path / 'src' / 'b'}: resizing frames from 48x48 to 32x32"]
+    assert [m for m in msgs if "resiz" in m] == [f"{tmp_path / 'src' / 'b'}: resizing 48x48 to 32x32 (fit crop)"]
     assert int(ds.read_frame("b", 2)[5, 5, 0]) == 30
 
 

@@ -24,16 +24,16 @@ import re
 from dataclasses import dataclass
 from itertools import chain, islice
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator, Literal
 
 import av
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from opa import config as opa_config
 from opa.config import option
 from opa.data import store
+from opa.data.fit import FitMode, check_mode, describe, fit_image, map_points
 from opa.io import read_image, read_json
 
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".webm", ".mkv"}
@@ -50,11 +50,19 @@ Frames = Iterator[tuple[int, np.ndarray]]  # (original frame index, RGB uint8 fr
 
 @dataclass
 class ImportConfig:
-    size: int | None = option(None, "resize frames to SIZE x SIZE; unset keeps the first video's size")
+    size: int | None = option(None, "frames become SIZE x SIZE (by fit); unset: the first video's shorter side "
+                              "(crop), longer side (pad) or its own size (stretch)")
+    fit: FitMode = option(
+        "crop", "how a frame of another aspect ratio becomes the dataset's: crop (the centre part), pad (black "
+        "bars) or stretch (each axis resized alone, the scene squashed)")
     every: int = option(1, "keep every k-th frame")
     clip_length: int | None = option(None, "cut videos into non-overlapping clips of this many kept frames")
     min_frames: int = option(11, "skip videos/clips shorter than this (paper clip: start 4 + stride 2 x 3 steps)")
     splits: str = option("0.8,0.1,0.1", "train,val,test fractions for sources without their own splits")
+    split_by: Literal["auto", "video", "time"] = option(
+        "auto", "video: each source video goes whole into one split (seeded); time: each source's clips are split "
+        "in time, the first part train, then val, the last part test (no frame in two splits); auto: time when "
+        "one video is cut into clips (--clip-length), video otherwise")
     seed: int = option(0, "seeds the split assignment")
     cvp_split: str | None = option(None, "CVP layout: which splits/<name>/ to use; unset = the only one")
     box_half: float = option(35.0, "CVP's square box half-size in px at 224 px, scaled with the frame")
@@ -75,6 +83,9 @@ def check_config(cfg: ImportConfig) -> None:
         raise ValueError(
             f"clip_length={cfg.clip_length} is shorter than min_frames={cfg.min_frames}: every clip would be skipped"
         )
+    check_mode(cfg.fit)
+    if cfg.split_by == "time" and cfg.clip_length is None:
+        raise ValueError("split_by=time needs clip_length: a video is split in time by its clips")
     if cfg.box_half <= 0:
         raise ValueError(f"box_half must be positive, got {cfg.box_half}")
     store.parse_splits(cfg.splits)
@@ -237,6 +248,18 @@ def _decoded(container: Any, every: int, path: Path, log: Log) -> Frames:
         log(f"{path}: only {count} of the {declared} frames its container declares could be decoded (truncated file?)")
 
 
+def count_frames(kind: str, path: Path) -> int:
+    """Frames a source holds, read without decoding (a video's packets): to split its clips in time before
+    the first is written."""
+    if kind == "frames":
+        return len(_files(path, IMAGE_EXTS))
+    if kind == "cvp":
+        return len(list(path.glob(CVP_GLOB)))
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        return sum(1 for packet in container.demux(stream) if packet.size)
+
+
 def open_video(path: Path, every: int, log: Log) -> tuple[float | None, Frames]:
     """(fps, frames) of a video file; raises if PyAV cannot open it or it has no video stream."""
     container = av.open(str(path))
@@ -276,18 +299,22 @@ def load_centres(folder: Path, num_frames: int, log: Log) -> np.ndarray | None:
     return centres.astype(np.float64)
 
 
-def gt_frame(centres: np.ndarray, height: int, width: int, box_half: float) -> list[dict[str, Any]]:
+def gt_frame(centres: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int], box_half: float,
+             how: str = "stretch") -> list[dict[str, Any]]:
     """Ground truth of one frame: CVP's fixed square box around each projected centre.
 
-    The half-size is given at 224 px wide and scales with the stored width so
-    boxes cover the same part of the scene at any resolution.
+    The half-size is given at 224 px wide and scales with the source's width so
+    boxes cover the same part of the scene at any resolution; centres and boxes
+    follow the frame as ``how`` fits it from ``src_hw`` to ``dst_hw``.
     """
-    h = box_half * width / CVP_REFERENCE_WIDTH
+    (h, w) = src_hw
+    half = box_half * w / CVP_REFERENCE_WIDTH
     objects = []
     for o, (x, y) in enumerate(centres):
-        cx, cy = float(x) * width, float(y) * height
+        c = np.array([float(x) * w, float(y) * h])
+        (cx, cy), (x0, y0), (x1, y1) = map_points(np.stack([c, c - half, c + half]), src_hw, dst_hw, how)
         objects.append({
-            "id": o + 1, "visible": True, "box": [cx - h, cy - h, cx + h, cy + h], "mask": None,
+            "id": o + 1, "visible": True, "box": [x0, y0, x1, y1], "mask": None,
             "center": [cx, cy], "position": None, "quaternion": None,
         })
     return objects
@@ -296,13 +323,14 @@ def gt_frame(centres: np.ndarray, height: int, width: int, box_half: float) -> l
 # ---------------------------------------------------------------- writing
 
 
-def fit(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``frame`` at (height, width) ``size``: INTER_AREA to shrink (no aliasing), INTER_LINEAR to grow."""
-    height, width = size
-    if frame.shape[:2] == (height, width):
-        return frame
-    shrink = height * width < frame.shape[0] * frame.shape[1]
-    return cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+def dataset_size(frame_hw: tuple[int, int], how: str) -> tuple[int, int]:
+    """The frame size of a dataset whose size is unset, from its first frame: square for crop and pad."""
+    h, w = frame_hw
+    if how == "crop":
+        return min(h, w), min(h, w)
+    if how == "pad":
+        return max(h, w), max(h, w)
+    return h, w
 
 
 def _first_only(log: Log) -> Log:
@@ -326,6 +354,7 @@ def write_one(
     box_half: float,
     dataset: dict[str, Any],
     note_resize: Log,
+    how: str = "crop",
 ) -> None:
     """Write one dataset video, streaming; the first frame written fixes the dataset size if unset.
 
@@ -342,14 +371,14 @@ def write_one(
     def stream() -> Iterator[np.ndarray]:
         for index, frame in frames:
             if dataset["size"] is None:
-                dataset["size"] = frame.shape[:2]
-            if frame.shape[:2] != dataset["size"]:
-                (h, w), (th, tw) = frame.shape[:2], dataset["size"]
-                note_resize(f"{meta['source']}: resizing frames from {w}x{h} to {tw}x{th}")
-                frame = fit(frame, dataset["size"])
+                dataset["size"] = dataset_size(frame.shape[:2], how)
+            src_hw = frame.shape[:2]
+            if src_hw != dataset["size"]:
+                note_resize(f"{meta['source']}: {describe(src_hw, dataset['size'], how)}")
+                frame = fit_image(frame, dataset["size"], how)
             kept.append(index)
             if gt is not None:
-                gt["frames"].append(gt_frame(centres[index], frame.shape[0], frame.shape[1], box_half))
+                gt["frames"].append(gt_frame(centres[index], src_hw, frame.shape[:2], box_half, how))
             yield np.ascontiguousarray(frame)
 
     store.write_video(out, name, stream(), dict(meta, source_frames=kept), gt)
@@ -374,14 +403,17 @@ def import_whole(out: Path, name: str, frames: Frames, meta: dict[str, Any], cen
     if len(head) < cfg.min_frames:
         _skip(summary, meta["source"], _too_short(len(head), cfg), log)
         return
-    write_one(out, name, chain(head, frames), meta, centres, cfg.box_half, dataset, _first_only(log))
+    write_one(out, name, chain(head, frames), meta, centres, cfg.box_half, dataset, _first_only(log), cfg.fit)
     summary["imported"].append(name)
 
 
 def import_clips(out: Path, base: str, frames: Frames, meta: dict[str, Any], centres: np.ndarray | None,
                  cfg: ImportConfig, dataset: dict[str, Any], log: Log, summary: dict[str, list],
-                 done: int) -> None:
+                 done: int, splits: list[str] | None = None) -> None:
     """One source cut into clips ``<base>_c000``...; the first ``done`` clips exist already.
+
+    ``splits``: clip i's split (split in time); a clip past its end goes to the last one; None: every
+    clip in ``meta``'s split.
 
     A clip is written only once the next full clip is read (or the source
     ends), so its ``last_clip`` flag is known and a resumed import can tell a
@@ -396,8 +428,9 @@ def import_clips(out: Path, base: str, frames: Frames, meta: dict[str, Any], cen
     def flush(clip: list[tuple[int, np.ndarray]], index: int, last: bool) -> None:
         if index >= done:
             name = clip_name(base, index)
-            write_one(out, name, iter(clip), dict(meta, clip_index=index, last_clip=last),
-                      centres, cfg.box_half, dataset, note_resize)
+            split = meta["split"] if not splits else splits[min(index, len(splits) - 1)]
+            write_one(out, name, iter(clip), dict(meta, clip_index=index, last_clip=last, split=split),
+                      centres, cfg.box_half, dataset, note_resize, cfg.fit)
             summary["imported"].append(name)
 
     for item in frames:
@@ -499,8 +532,26 @@ def _sources(items: list[tuple[str, Path]], splits_dir: Path | None, cfg: Import
         names = unique_names(p.name for p in listed)
         return [(n, "cvp", p, split_of[p.name]) for n, p in zip(names, listed)], skipped
     stems = [p.stem if kind == "video-file" else p.resolve().name for kind, p in items]
+    if split_in_time(cfg, len(items)):
+        return [(n, kind, p, "time") for n, (kind, p) in zip(unique_names(stems), items)], []
     splits = store.assign_splits(len(items), store.parse_splits(cfg.splits), cfg.seed)
     return [(n, kind, p, split) for n, (kind, p), split in zip(unique_names(stems), items, splits)], []
+
+
+def split_in_time(cfg: ImportConfig, sources: int) -> bool:
+    """Whether each source's clips are split in time (split_by time, or auto with one source cut into clips)."""
+    return cfg.split_by == "time" or (cfg.split_by == "auto" and cfg.clip_length is not None and sources == 1)
+
+
+def clip_splits(kind: str, path: Path, cfg: ImportConfig, log: Log) -> list[str]:
+    """The split of each clip of a source split in time: contiguous blocks by ``cfg.splits``."""
+    assert cfg.clip_length is not None
+    frames = count_frames(kind, path)
+    clips = -(-frames // cfg.every) // cfg.clip_length
+    splits = store.time_splits(max(clips, 1), store.parse_splits(cfg.splits))
+    counts = ", ".join(f"{k} {splits.count(k)}" for k in store.SPLITS)
+    log(f"{path}: {clips} clips of {cfg.clip_length} frames split in time ({counts})")
+    return splits
 
 
 def _open_source(kind: str, path: Path, cfg: ImportConfig, log: Log) -> tuple[float | None, Frames, np.ndarray | None]:
@@ -550,7 +601,8 @@ def import_source(src: str | Path, out: str | Path, cfg: ImportConfig, log: Log 
                 if cfg.clip_length is None:
                     import_whole(out, name, frames, meta, centres, cfg, dataset, log, summary)
                 else:
-                    import_clips(out, name, frames, meta, centres, cfg, dataset, log, summary, len(done))
+                    in_time = clip_splits(kind, path, cfg, log) if split == "time" else None
+                    import_clips(out, name, frames, meta, centres, cfg, dataset, log, summary, len(done), in_time)
             except Exception as err:  # one unreadable source must not stop the others
                 _skip(summary, str(path), f"could not be read ({type(err).__name__}: {err})", log)
     finally:

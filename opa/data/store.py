@@ -127,6 +127,13 @@ def assign_splits(n: int, fractions: Sequence[float], seed: int) -> list[str]:
     return names
 
 
+def time_splits(n: int, fractions: Sequence[float]) -> list[str]:
+    """Split name of each of ``n`` consecutive clips of one recording: contiguous blocks in time, train first,
+    test last, cut at the same rounded boundaries as :func:`assign_splits`."""
+    bounds = [0] + [int(round(n * x)) for x in np.cumsum(fractions)[:-1]] + [n]
+    return [split for split, lo, hi in zip(SPLITS, bounds[:-1], bounds[1:]) for _ in range(lo, hi)]
+
+
 # ---------------------------------------------------------------- writing
 
 

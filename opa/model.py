@@ -30,6 +30,9 @@ from opa.generator import Generator, GeneratorConfig
 from opa.segmenter import Detections, Segmenter, SegmenterConfig, build_segmenter
 
 
+# The longest rollout model.fallback keeps a decision for (steps past it never fall back).
+MAX_STEPS = 64
+
 @dataclass
 class LossConfig:
     c1: float = option(1.0, "weight of L_con (Eq. 11)")
@@ -65,6 +68,10 @@ class ModelConfig:
     velocity_gate: float = option(
         0.1, "with clips.context > 1: an entity's partner in the context frame before lies at most this far away "
         "(image fraction); farther, or none, and it starts at rest")
+    fallback: bool = option(
+        False, "do no harm: at each predicted step where the last validation's MSE was above copy-last's, the "
+        "predicted frame is the input frame (boxes and masks stay D's); which steps is saved with the model, said "
+        "at every validation and in every evaluation")
     copy_from: Literal["previous", "input"] = option(
         "previous", "the frame G copies background and object pixels from at each step: previous = the previous "
         "predicted frame (Eq. 7 read literally, the paper); input = the last real frame, with the objects' boxes "
@@ -199,6 +206,25 @@ class OPA(nn.Module):
         self.generator = Generator(cfg.generator)
         if cfg.freeze_segmenter:
             self.segmenter.requires_grad_(False)
+        # Step k+1 copies the input frame where copy_steps[k] (model.fallback, set by validation).
+        self.register_buffer("copy_steps", torch.zeros(MAX_STEPS, dtype=torch.bool))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Checkpoints from before model.fallback hold no copy_steps: none of their steps falls back.
+        state_dict.setdefault(prefix + "copy_steps", torch.zeros_like(self.copy_steps))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def set_fallback(self, model_mse: torch.Tensor, copy_mse: torch.Tensor) -> list[int]:
+        """model.fallback: steps (1-based) whose validation MSE ``model_mse[k]`` is above copy-last's
+        ``copy_mse[k]`` copy the input frame from now on; returns them."""
+        worse = (model_mse > copy_mse).cpu()
+        self.copy_steps.zero_()
+        self.copy_steps[: len(worse)] = worse[:MAX_STEPS]
+        return self.fallback_steps()
+
+    def fallback_steps(self) -> list[int]:
+        """The predicted steps (1-based) that copy the input frame (model.fallback); [] when off."""
+        return [k + 1 for k in torch.nonzero(self.copy_steps).flatten().tolist()] if self.cfg.fallback else []
 
     @property
     def image_size(self) -> int:
@@ -265,8 +291,11 @@ class OPA(nn.Module):
     takes_history = True
 
     def rollout(self, image: torch.Tensor, steps: int, gt: dict[str, torch.Tensor] | None = None,
-                history: torch.Tensor | None = None) -> list[dict[str, Any]]:
+                history: torch.Tensor | None = None, fallback: bool = True) -> list[dict[str, Any]]:
         """From one frame (B, 3, S, S), ``steps`` predicted frames; each predicted frame feeds the next step.
+
+        With model.fallback (and ``fallback``; validation, which decides it, turns it off) the steps
+        of :meth:`fallback_steps` return the input frame as ``I_hat``, ``out["fallback"]`` True.
 
         ``history`` (B, C-1, 3, S, S): the context frames before ``image``, oldest first; the
         entities then start with the centre motion observed from the last of them
@@ -284,7 +313,12 @@ class OPA(nn.Module):
             state, _ = self.encode(image)
             if c0:
                 state = self.observe_velocity(state, self._earlier_entities(history[:, -1]))
-        return self._roll(image, state, steps)
+        outs = self._roll(image, state, steps)
+        copied = set(self.fallback_steps()) if fallback else set()
+        for k, out in enumerate(outs, 1):
+            if k in copied:
+                out["I_hat"], out["fallback"] = image.clone(), True
+        return outs
 
     def observe_velocity(self, state: Entities, earlier: Entities, order: torch.Tensor | None = None) -> Entities:
         """``state`` with each entity's centre motion since the context frame before: x^t - x^{t-1}.

@@ -391,6 +391,9 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 "motion": motion_summary(o["centre"], o["static"]),
                 "mask_iou": [_list_summary(c) for c in o["iou"]],
             }
+        steps_copied = getattr(models[name], "fallback_steps", lambda: [])()
+        if steps_copied:  # model.fallback: never silent
+            entry["fallback_steps"] = steps_copied
         report["models"][name] = entry
     return report, draw
 
@@ -467,6 +470,10 @@ def format_table(report: dict[str, Any], markdown: bool = True) -> str:
     else:
         widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
         lines += ["  ".join(str(c).ljust(w) for c, w in zip(r, widths)) for r in [head] + rows]
+    for n, v in models.items():
+        if v.get("fallback_steps"):
+            lines.append(f"{n}: step(s) {', '.join(map(str, v['fallback_steps']))} are the input frame "
+                         f"(model.fallback: its validation MSE there was above copy-last's)")
     obj = {n: v["objects"] for n, v in models.items() if "objects" in v}
     if obj:
         lines += ["", "Objects (matched to ground truth at the input frame, IoU >= 0.5): centre error in pixels "

@@ -185,6 +185,11 @@ class OPAModule(L.LightningModule):
         self.log("train/stage", float(self.stage), batch_size=bs)
         return terms["L"]
 
+    @property
+    def _own(self) -> dict[str, bool]:
+        """rollout()'s arguments for the model's own frames: validation judges model.fallback on them."""
+        return {"fallback": False} if hasattr(self.model, "fallback_steps") else {}
+
     def on_validation_epoch_start(self) -> None:
         self._val = {"mse": [], "copy": []}
         self._val_pics = []
@@ -204,9 +209,10 @@ class OPAModule(L.LightningModule):
                 for k in ("L_con_box", "L_con_box_static"):
                     self._val.setdefault(k, []).append(dyn[k].detach().reshape(1))
             elif c0 and getattr(self.model, "takes_history", False):
-                outs = self.model.rollout(frames[:, c0], steps, batch.get("gt"), history=frames[:, :c0])
+                outs = self.model.rollout(frames[:, c0], steps, batch.get("gt"), history=frames[:, :c0],
+                                          **self._own)
             else:
-                outs = self.model.rollout(frames[:, c0], steps, gt_since(batch.get("gt"), c0))
+                outs = self.model.rollout(frames[:, c0], steps, gt_since(batch.get("gt"), c0), **self._own)
         pred = torch.stack([o["I_hat"] for o in outs], 1).float()
         truth = frames[:, context:]
         mse = mse_per_step(pred, truth)
@@ -229,6 +235,13 @@ class OPAModule(L.LightningModule):
             if self._val.get(k):
                 self.log(f"val/{k}", torch.cat(self._val[k]).mean(), rank_zero_only=True)
         self.log("val/mse_copy_last", copy.mean(), rank_zero_only=True)
+        if getattr(getattr(self.model, "cfg", None), "fallback", False):
+            before = self.model.fallback_steps()
+            now = self.model.set_fallback(mse.mean(0), copy.mean(0))
+            if now != before and self.trainer.is_global_zero:
+                ratio = ", ".join(f"{r:.3f}" for r in (mse.mean(0) / copy.mean(0).clamp(min=1e-12)).tolist())
+                self.log_fn(f"model.fallback: step(s) {now or 'none'} copy the input frame from now on "
+                            f"(validation MSE / copy-last per step {ratio})")
         for k in range(mse.shape[1]):
             self.log(f"val/mse_step{k + 1}", mse[:, k].mean(), rank_zero_only=True)
             self.log(f"val/mse_copy_last_step{k + 1}", copy[:, k].mean(), rank_zero_only=True)

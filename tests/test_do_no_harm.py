@@ -1,0 +1,63 @@
+"""Do no harm: where OPA finds nothing to move its frame is the input frame, and model.fallback copies the
+input frame at the steps validation says the model loses, saying so."""
+from __future__ import annotations
+
+import torch
+
+from opa.dynamics import DynamicsConfig
+from opa.generator import GeneratorConfig
+from opa.model import OPA, ModelConfig
+from opa.segmenter import SegmenterConfig
+
+
+def _model(**kw) -> OPA:
+    torch.manual_seed(0)
+    cfg = ModelConfig(segmenter=SegmenterConfig(backbone="resnet18", init="none", image_size=32),
+                      dynamics=DynamicsConfig(feature_channels=256), entities=2, copy_from="input",
+                      generator=GeneratorConfig(appearance="warp", mask_edges="guided", fill="inpaint"), **kw)
+    return OPA(cfg, load_init=False).eval()
+
+
+def _image() -> torch.Tensor:
+    g = torch.Generator().manual_seed(1)
+    return torch.rand(2, 3, 32, 32, generator=g)
+
+
+def test_with_no_entities_every_predicted_frame_is_the_input_bit_for_bit():
+    model = _model(min_score=1.01)  # no detection scores above 1: no entities
+    image = _image()
+    with torch.no_grad():
+        outs = model.rollout(image, 3)
+    assert not outs[0]["valid"].any()
+    for out in outs:
+        assert torch.equal(out["I_hat"], image)
+
+
+def test_fallback_copies_the_input_where_validation_said_so_and_is_saved_with_the_model():
+    model = _model(fallback=True)
+    for p in model.generator.parameters():  # an untrained G may already give the input back: make it not
+        torch.nn.init.normal_(p, std=0.2)
+    image = _image()
+    with torch.no_grad():
+        own = model.rollout(image, 3)
+    assert not torch.equal(own[1]["I_hat"], image)
+    assert model.set_fallback(torch.tensor([1.2, 0.8, 0.9]), torch.tensor([1.0, 1.0, 1.0])) == [1]
+    with torch.no_grad():
+        outs = model.rollout(image, 3)
+        judged = model.rollout(image, 3, fallback=False)  # what validation scores
+    assert torch.equal(outs[0]["I_hat"], image) and outs[0].get("fallback")
+    assert torch.equal(outs[1]["I_hat"], own[1]["I_hat"]) and not outs[1].get("fallback")
+    assert torch.equal(judged[0]["I_hat"], own[0]["I_hat"])
+
+    again = _model(fallback=True)
+    again.load_state_dict(model.state_dict())
+    assert again.fallback_steps() == [1]
+    old = {k: v for k, v in model.state_dict().items() if k != "copy_steps"}  # a checkpoint from before
+    again.load_state_dict(old)
+    assert again.fallback_steps() == []
+
+
+def test_fallback_off_never_copies_whatever_validation_said():
+    model = _model()
+    model.set_fallback(torch.tensor([2.0]), torch.tensor([1.0]))
+    assert model.fallback_steps() == []

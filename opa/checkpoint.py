@@ -42,12 +42,13 @@ _MAGIC = [(b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"GIF
           (b"\x1f\x8b", "a gzip file"), (b"\x93NUMPY", "a NumPy array file")]
 
 
-def checkpoint_of(path: str | Path) -> Path:
-    """The model file a path names: the file itself, or a run folder's best (else last) checkpoint,
-    else the folder's exported ``model.pt``."""
+def checkpoint_of(path: str | Path, prefer: str = "best") -> Path:
+    """The model file a path names: the file itself, or a run folder's best (else last) checkpoint
+    (``prefer="last"``: its last, else best), else the folder's exported ``model.pt``."""
     path = Path(path)
     if path.is_dir():
-        for rel in ("checkpoints/best.ckpt", "checkpoints/last.ckpt", EXPORT_NAME):
+        order = ("best", "last") if prefer == "best" else ("last", "best")
+        for rel in (*(f"checkpoints/{name}.ckpt" for name in order), EXPORT_NAME):
             if (path / rel).is_file():
                 return path / rel
         raise FileNotFoundError(f"{path}: a folder without checkpoints/best.ckpt or last.ckpt (made by opa train) "

@@ -280,3 +280,19 @@ def test_sigkill_while_writing_a_checkpoint_then_resume(seg_dir, tiny_labels, tm
     assert resumed["epoch"] == 1 and resumed["global_step"] == 2 * steps  # one more epoch after the good one
     assert not list(ckpts.glob(".*.tmp"))  # the killed write's remains are gone
     assert read_json(out / "run.json")["finished"]
+
+
+def test_a_run_folder_names_its_best_checkpoint_or_its_last_when_asked(tmp_path):
+    from opa.evaluation.run import resolve_models
+
+    for run in ("opa", "nofactor"):
+        (tmp_path / run / "checkpoints").mkdir(parents=True)
+        for name in ("best", "last"):
+            (tmp_path / run / "checkpoints" / f"{name}.ckpt").write_bytes(b"")
+    assert checkpoint_of(tmp_path / "opa") == tmp_path / "opa" / "checkpoints" / "best.ckpt"
+    assert checkpoint_of(tmp_path / "opa", "last") == tmp_path / "opa" / "checkpoints" / "last.ckpt"
+    # opa evaluate prefer=last (the quickstart's): the model and its sibling baselines at their budgets' end
+    specs = resolve_models(tmp_path / "opa", ["copy-last", "nofactor"], "last")
+    assert specs["__main__"][1].name == specs["nofactor"][1].name == "last.ckpt"
+    (tmp_path / "nofactor" / "checkpoints" / "last.ckpt").unlink()
+    assert checkpoint_of(tmp_path / "nofactor", "last").name == "best.ckpt"  # no last: the best there is

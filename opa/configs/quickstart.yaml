@@ -33,5 +33,9 @@ simvp_minutes: 1.0
 baselines: opa-oracle,nofactor,nofactor-gt,simvp
 # Scored, not trained: they read the true future, to say what moving object pixels could buy at best.
 ceilings: gt-shift,gt-shift-fill
-evaluate: {split: test, samples: 6}
+# Every model is scored at the end of its budget (last.ckpt): best.ckpt is chosen on 8 validation clips, and in a
+# staged run it compares stage 1's validations (cached detections) with the joint stage's (the live segmenter).
+# On the quickstart of 2026-12-17 best.ckpt gave OPA 1.051 / 0.971 x copy-last (own / unseen), last.ckpt 0.951 / 0.895
+# (docs/results.md).
+evaluate: {split: test, samples: 6, prefer: last}
 pseudo_label_viz: 6

@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Literal, Protocol
 
 import numpy as np
 import torch
@@ -57,6 +57,9 @@ class EvalConfig:
     batch_size: int = option(8, "clips per forward pass")
     lpips: bool = option(True, "compute LPIPS when the AlexNet weights are on this machine")
     samples: int = option(6, "clips drawn in the qualitative figures")
+    prefer: Literal["best", "last"] = option(
+        "best", "which checkpoint of a run folder (the model and its sibling baselines): best (lowest val/mse) or "
+        "last (the model at the end of its budget)")
 
 
 class CopyLast:

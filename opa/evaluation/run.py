@@ -23,9 +23,11 @@ from opa.run_config import METHODS
 from opa.viz import write_index
 
 
-def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tuple[str, Path | None]]:
-    """Name -> (method, checkpoint) of the evaluated model and each baseline, in table order."""
-    main = checkpoint_of(checkpoint)
+def resolve_models(checkpoint: str | Path, baselines: list[str], prefer: str = "best"
+                   ) -> dict[str, tuple[str, Path | None]]:
+    """Name -> (method, checkpoint) of the evaluated model and each baseline, in table order; a run folder
+    gives its ``prefer`` checkpoint (best or last)."""
+    main = checkpoint_of(checkpoint, prefer)
     run = run_dir_of(main)
     out: dict[str, tuple[str, Path | None]] = {}
     for item in baselines:
@@ -40,13 +42,13 @@ def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tu
             out[name] = ("static", main)  # the evaluated model itself, its D's boxes held
             continue
         if where:
-            out[name] = ("", checkpoint_of(where))
+            out[name] = ("", checkpoint_of(where, prefer))
         elif name in METHODS:
             sibling = run.parent / name
             if not sibling.is_dir():
                 raise FileNotFoundError(f"baseline {name}: no run folder {sibling}; train it with "
                                         f"`opa train DATA --model {name} --out {sibling}` or pass {name}=PATH")
-            out[name] = ("", checkpoint_of(sibling))
+            out[name] = ("", checkpoint_of(sibling, prefer))
         else:
             raise ValueError(f"unknown baseline {name!r}: use copy-last, static, {', '.join(CEILINGS)}, "
                              f"NAME=CHECKPOINT, or one of {METHODS}")
@@ -56,7 +58,7 @@ def resolve_models(checkpoint: str | Path, baselines: list[str]) -> dict[str, tu
 def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str], out: str | Path | None,
                  cfg: EvalConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Evaluate; write ``metrics.json``, ``metrics.md``, the figures and ``index.html`` into ``out``."""
-    specs = resolve_models(checkpoint, baselines)
+    specs = resolve_models(checkpoint, baselines, cfg.prefer)
     main_ckpt = specs["__main__"][1]
     assert main_ckpt is not None
     out = Path(out) if out is not None else run_dir_of(main_ckpt) / f"eval-{cfg.split}"

@@ -14,7 +14,8 @@ precision: auto
 # No dynamics stage by default (dynamics_share 0): with detected objects it made the quickstart's OPA worse here
 # (1.025 / 1.123 x copy-last own / unseen against 0.986 / 0.898 on the same data and segmenter), though it
 # teaches the oracle's D motion (centre error 0.27-0.45 x holding still's against 0.83): docs/results.md,
-# which gives the overrides that turn it and the relational D on.
+# which gives the overrides that turn it and the relational D on (with model.dynamics.inputs=mask: reading
+# the features, its motion did not carry over to the unseen look, 2.1 x holding still's centre error).
 staged: {share: 0.7, epoch_steps: 50, cache: {bf16: auto, max_share: 0.25}}
 model:
   # roi_sampling 1: as configs/pretrain-seg-cpu.yaml trains it (one RoIAlign sample per bin).

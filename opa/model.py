@@ -33,6 +33,7 @@ from opa.segmenter import Detections, Segmenter, SegmenterConfig, build_segmente
 # The longest rollout model.fallback keeps a decision for (steps past it never fall back).
 MAX_STEPS = 64
 
+
 @dataclass
 class LossConfig:
     c1: float = option(1.0, "weight of L_con (Eq. 11)")

@@ -19,8 +19,8 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 import torch
-import yaml
 
+from opa import config as config_lib
 from opa.checkpoint import checkpoint_of, load_checkpoint, run_dir_of
 from opa.data.fit import check_mode, describe, fit_image
 from opa.data.store import encode_mask
@@ -158,13 +158,14 @@ def _read_video(path: Path, frame: int, future: int, stride: int) -> list[np.nda
 
 def trained_fit(checkpoint: Path) -> str | None:
     """The ``fit`` the run's training data was imported with (run.json -> DATA/import.yaml), if it says."""
+    from opa.data.importers import ImportConfig
+
     try:
-        data = Path(read_json(run_dir_of(checkpoint) / "run.json")["data"])
-        text = (data / "import.yaml").read_text()
+        settings = Path(read_json(run_dir_of(checkpoint) / "run.json")["data"]) / "import.yaml"
     except (OSError, KeyError, TypeError, ValueError):
         return None
-    fit = (yaml.safe_load(text) or {}).get("fit")
-    return fit if isinstance(fit, str) else None
+    # A settings file that does not parse is an error naming it, not a silent crop.
+    return config_lib.load(ImportConfig, settings).fit if settings.is_file() else None
 
 
 def write_prediction(out: str | Path, pred: Prediction, truth: list[np.ndarray] | None = None) -> list[Path]:

@@ -76,12 +76,12 @@ def describe(src_hw: tuple[int, int], dst_hw: tuple[int, int], how: str) -> str:
     """One line saying what fitting does to a frame, e.g. for the import's and the predictor's log."""
     (h, w), (dh, dw) = src_hw, dst_hw
     x0, y0, x1, y1 = fit_window(src_hw, dst_hw, how)
-    window = (x1 - x0, y1 - y0)
-    then = f", then {x1 - x0}x{y1 - y0} -> {dw}x{dh}" if window != (dw, dh) else ""
-    if how == "crop" and window != (w, h):
-        return f"cropping the centre {x1 - x0}x{y1 - y0} of {w}x{h}{then} (fit crop)"
-    if how == "pad" and window != (w, h):
-        return f"padding {w}x{h} with black bars to {x1 - x0}x{y1 - y0}{then} (fit pad)"
+    ww, wh = x1 - x0, y1 - y0
+    then = f", then {ww}x{wh} -> {dw}x{dh}" if (ww, wh) != (dw, dh) else ""
+    if how == "crop" and (ww, wh) != (w, h):
+        return f"cropping the centre {ww}x{wh} of {w}x{h}{then} (fit crop)"
+    if how == "pad" and (ww, wh) != (w, h):
+        return f"padding {w}x{h} with black bars to {ww}x{wh}{then} (fit pad)"
     if h * dw != w * dh:
         return f"stretching {w}x{h} to {dw}x{dh} (fit stretch: the scene squashed)"
     return f"resizing {w}x{h} to {dw}x{dh} (fit {how})"

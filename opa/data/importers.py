@@ -300,7 +300,7 @@ def load_centres(folder: Path, num_frames: int, log: Log) -> np.ndarray | None:
 
 
 def gt_frame(centres: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int], box_half: float,
-             how: str = "stretch") -> list[dict[str, Any]]:
+             how: str) -> list[dict[str, Any]]:
     """Ground truth of one frame: CVP's fixed square box around each projected centre.
 
     The half-size is given at 224 px wide and scales with the source's width so
@@ -354,7 +354,7 @@ def write_one(
     box_half: float,
     dataset: dict[str, Any],
     note_resize: Log,
-    how: str = "crop",
+    how: str,
 ) -> None:
     """Write one dataset video, streaming; the first frame written fixes the dataset size if unset.
 

@@ -112,13 +112,18 @@ def parse_splits(text: str | Sequence[float]) -> tuple[float, float, float]:
     return parts[0], parts[1], parts[2]
 
 
+def _split_bounds(n: int, fractions: Sequence[float]) -> list[int]:
+    """Where ``n`` items are cut into the splits: rounded cumulative boundaries, so counts are never negative
+    and sum to n."""
+    return [0] + [int(round(n * x)) for x in np.cumsum(fractions)[:-1]] + [n]
+
+
 def assign_splits(n: int, fractions: Sequence[float], seed: int) -> list[str]:
     """Split name of each of ``n`` videos: a seeded permutation cut by ``fractions``.
 
     Depends only on (n, fractions, seed), so every shard of a job agrees.
     """
-    # Cut at rounded cumulative boundaries: counts are never negative and sum to n.
-    bounds = [0] + [int(round(n * x)) for x in np.cumsum(fractions)[:-1]] + [n]
+    bounds = _split_bounds(n, fractions)
     order = np.random.default_rng(np.random.SeedSequence([seed, 0x5A17])).permutation(n)
     names = [""] * n
     for split, lo, hi in zip(SPLITS, bounds[:-1], bounds[1:]):
@@ -130,7 +135,7 @@ def assign_splits(n: int, fractions: Sequence[float], seed: int) -> list[str]:
 def time_splits(n: int, fractions: Sequence[float]) -> list[str]:
     """Split name of each of ``n`` consecutive clips of one recording: contiguous blocks in time, train first,
     test last, cut at the same rounded boundaries as :func:`assign_splits`."""
-    bounds = [0] + [int(round(n * x)) for x in np.cumsum(fractions)[:-1]] + [n]
+    bounds = _split_bounds(n, fractions)
     return [split for split, lo, hi in zip(SPLITS, bounds[:-1], bounds[1:]) for _ in range(lo, hi)]
 
 

@@ -79,7 +79,7 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
 
     out = tmp_path / "seg"
     cfg = _cfg(rounds=2, viz=0, self_train=SelfTrainConfig(score=0.01, overlap=1.0, every=2, steps=2),
-               curve_every=2, curve_frames=3, precision="bf16-mixed")
+               curve_every=2, curve_frames=3, precision="32-true")
     report = pretrain_segmenter(tiny_labels, out, cfg, log=lambda m: None)
     ev = json.loads((out / "eval.json").read_text())
     assert [e["round"] for e in ev["rounds"]] == [1, 2] and [e["steps"] for e in ev["rounds"]] == [4, 2]
@@ -98,6 +98,20 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
     messages = []  # finished rounds are not trained again
     pretrain_segmenter(tiny_labels, out, cfg, log=messages.append)
     assert sum("already trained" in m for m in messages) == 2 and not any("resuming" in m for m in messages)
+
+
+def test_pretrain_under_bf16_autocast_trains_scores_and_draws_its_curve(tiny_labels, tmp_path):
+    # configs/pretrain-seg-cpu.yaml trains under bf16 where the CPU has bfloat16 units; where it has not, PyTorch
+    # emulates them ~10 x slower, so this run is as small as covers the path: 2 steps, one frame a video scored.
+    out = tmp_path / "seg"
+    cfg = _cfg(steps=2, val_every=2, viz=0, eval_every=100, curve_every=2, curve_frames=2, precision="bf16-mixed")
+    report = pretrain_segmenter(tiny_labels, out, cfg, log=lambda m: None)
+    assert 0 <= report["mask_AP50"] <= 1
+    assert torch.load(out / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 2
+    saved = torch.load(out / "segmenter.pt", weights_only=False)
+    assert all(v.dtype == torch.float32 for v in saved["state_dict"].values() if v.is_floating_point())
+    curve = json.loads((out / "ap_curve.json").read_text())
+    assert [p["step"] for p in curve["points"]] == [2] and 0 <= curve["points"][0]["all"] <= 1
 
 
 def test_a_time_budget_ends_each_round_at_its_share_instead_of_its_steps(tiny_labels, tmp_path):

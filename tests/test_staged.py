@@ -71,9 +71,12 @@ def test_cached_rollout_equals_the_live_segmenter(tiny_labels, segmenter_run, tm
 def test_bf16_cache_holds_close_detections_under_its_own_key(tiny_labels, segmenter_run, tmp_path):
     """cache.bf16 runs the segmenter under bfloat16 autocast: its own cache, the same frames, close boxes."""
     model = _model(segmenter_run)
-    clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
-    full = build_cache(model, tiny_labels, tmp_path / "a", CacheConfig(every=1, batch_size=3), log=QUIET)
-    half = build_cache(model, tiny_labels, tmp_path / "b", CacheConfig(every=1, batch_size=3, bf16=True), log=QUIET)
+    # Every 2nd frame of the training videos: emulated bf16 (a CPU without bfloat16 units) is slow.
+    clips = ClipConfig(size=64, start=0, stride=2, context=1, horizon=2)
+    full = build_cache(model, tiny_labels, tmp_path / "a", CacheConfig(every=2, batch_size=3, splits=("train",)),
+                       log=QUIET)
+    half = build_cache(model, tiny_labels, tmp_path / "b",
+                       CacheConfig(every=2, batch_size=3, splits=("train",), bf16=True), log=QUIET)
     assert full.name != half.name  # a bf16 cache is never read as a float32 one
     a = next(iter(DataLoader(CachedClips(full, "train", clips), batch_size=2)))
     b = next(iter(DataLoader(CachedClips(half, "train", clips), batch_size=2)))
@@ -189,8 +192,8 @@ def _stopped_and_resumed_equals(data: Path, seg: Path, cfg: TrainConfig, tmp_pat
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
-@pytest.mark.parametrize("method,extra", [("opa", ()), ("opa-oracle", ()), ("nofactor", ()), ("nofactor-gt", ()),
-                                          ("simvp", ()),
+# OPA once, with velocity: emulated bf16 makes each OPA run ~50 s on a CPU without bfloat16 units.
+@pytest.mark.parametrize("method,extra", [("opa-oracle", ()), ("nofactor", ()), ("nofactor-gt", ()), ("simvp", ()),
                                           ("opa", ("model.dynamics.velocity=true",))])
 def test_every_method_trains_under_bf16(tiny_labels, segmenter_run, tmp_path, method, extra):
     # configs/cpu.yaml trains under bf16 autocast: D's bf16 outputs meet float32 targets in both stages.

@@ -252,6 +252,25 @@ def test_bounded_cache_holds_whole_videos_trains_on_them_and_goes_on_next_time(t
     assert len(CachedClips(again, "train", clips)) == order.count("train")
 
 
+def test_cache_holds_only_the_frames_its_clips_read(tiny_labels, segmenter_run, tmp_path):
+    # With fixed starts a clip reads 3 of a video's frames: caching the others would spend the bound for nothing.
+    model = _model(segmenter_run)
+    fixed = ClipConfig(size=64, starts="fixed", start=2, stride=2, context=1, horizon=2)
+    part = build_cache(model, tiny_labels, tmp_path / "part", CacheConfig(every=2), log=QUIET,
+                       clips={"train": [fixed], "val": [fixed]})
+    whole = build_cache(model, tiny_labels, tmp_path / "whole", CacheConfig(every=2), log=QUIET)
+    assert part.name != whole.name
+    assert all(v["frames"] == [2, 4, 6] for v in read_json(part / "index.json")["videos"])
+    a, b = CachedClips(part, "train", fixed), CachedClips(whole, "train", fixed)
+    assert len(a) == len(b) == 3
+    for i in range(len(a)):
+        x, y = a[i], b[i]
+        assert x["video"] == y["video"] and all(torch.equal(x[k], y[k]) for k in ("indices", "frames", "boxes", "feats"))
+    # Random starts are offered only where the cache holds the whole clip: here start 2 alone.
+    spread = CachedClips(part, "train", replace(fixed, starts="random"))
+    assert [int(spread[i]["indices"][0]) for i in range(len(spread))] == [2, 2, 2]
+
+
 @pytest.mark.parametrize("method", ["opa", "opa-oracle"])
 def test_staged_run_goes_dynamics_stage1_joint_and_resumes_across(tiny_labels, segmenter_run, tmp_path, method):
     cfg = _cfg(f"method={method}", "staged.dynamics_share=0.2", "staged.epochs=1", "staged.epoch_steps=3",

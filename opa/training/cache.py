@@ -38,7 +38,7 @@ import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -57,7 +57,8 @@ from opa.run_config import CacheConfig  # the settings live with the run configs
 _ARRAYS = ("frames", "boxes", "scores", "count", "masks", "feats")
 
 
-def cache_key(model: OPA, manifest: Path, cfg: CacheConfig) -> str:
+def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
+              clips: Mapping[str, Sequence[ClipConfig]] | None = None) -> str:
     """A digest of everything the cached arrays depend on."""
     h = hashlib.sha256()
     for name, tensor in sorted(model.segmenter.state_dict().items()):
@@ -67,13 +68,21 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig) -> str:
                 "oracle": model.oracle, "every": cfg.every, "splits": list(cfg.splits)}
     if cfg.bf16:  # keys of caches made before the option existed stay valid
         settings["bf16"] = True
+    if clips is not None:
+        settings["clips"] = {split: [config_lib.to_dict(c) for c in cs] for split, cs in sorted(clips.items())}
     h.update(json.dumps(settings, sort_keys=True).encode())
     h.update(manifest.read_bytes())
     return h.hexdigest()[:16]
 
 
-def _frames_of(rec: store.VideoRecord, every: int) -> list[int]:
-    return list(range(0, rec.num_frames, every))
+def _frames_of(rec: store.VideoRecord, every: int, clips: Sequence[ClipConfig] | None = None) -> list[int]:
+    """The frames cached of a video: every ``every``-th, or with ``clips`` only those some clip of theirs reads
+    (fixed starts read 4 of a 16-frame video's 8 even frames: caching the rest would take half the bound)."""
+    frames = range(0, rec.num_frames, every)
+    if clips is None:
+        return list(frames)
+    used = {f for c in clips for s in valid_starts(rec.num_frames, c) for f in clip_indices(s, c)}
+    return [f for f in frames if f in used]
 
 
 def cache_order(videos: list[store.VideoRecord], splits: tuple[str, ...]) -> list[store.VideoRecord]:
@@ -111,7 +120,7 @@ def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | Non
 
 
 def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig, log: Callable[[str], None] = print,
-                max_seconds: float | None = None) -> Path:
+                max_seconds: float | None = None, clips: Mapping[str, Sequence[ClipConfig]] | None = None) -> Path:
     """Run the segmenter (eval mode) over the cached frames of ``cfg.splits``; returns the cache folder.
 
     A complete cache with the same key is reused as it is; caches of other keys in
@@ -124,7 +133,7 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
     if cfg.bf16 == "auto":
         cfg = replace(cfg, bf16=bf16_native())
     st = store.Store(root)
-    key = cache_key(model, root / "manifest.json", cfg)
+    key = cache_key(model, root / "manifest.json", cfg, clips)
     top = Path(run) / "cache"
     folder = top / key
     if (folder / "index.json").is_file() and read_json(folder / "index.json").get("complete"):
@@ -148,8 +157,9 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
                              "size": size, "patch": patch, "slots": slots, "videos": [], "complete": False}
     row = 0
     for rec in videos:
-        frames = _frames_of(rec, cfg.every)
-        index["videos"].append({"name": rec.name, "split": rec.split, "row": row, "frames": frames})
+        frames = _frames_of(rec, cfg.every, None if clips is None else clips.get(rec.split))
+        index["videos"].append({"name": rec.name, "split": rec.split, "row": row, "frames": frames,
+                                "num_frames": rec.num_frames})
         row += len(frames)
     shapes = {"frames": ((row, size, size, 3), np.uint8), "boxes": ((row, slots, 4), np.float32),
               "scores": ((row, slots), np.float32), "count": ((row,), np.int16),
@@ -228,18 +238,18 @@ class CachedClips(Dataset):
         self.cfg, self.seed, self.epoch = cfg, seed, 0
         self.arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS
                        if frames or name != "frames"}
-        self.items: list[tuple[str, int, list[int]]] = []
+        self.items: list[tuple[str, dict[int, int], list[int]]] = []
         # In the dataset's (name) order, as ClipDataset lists them, whatever order they were cached in.
         for v in sorted(index["videos"][:done], key=lambda v: v["name"]):
             if v["split"] != split:
                 continue
-            n = v["frames"][-1] + 1
-            starts = [s for s in valid_starts(n, cfg) if s % every == 0]
+            rows = {f: v["row"] + i for i, f in enumerate(v["frames"])}
+            n = v.get("num_frames", v["frames"][-1] + 1)  # caches made before num_frames was kept
+            starts = [s for s in valid_starts(n, cfg) if all(f in rows for f in clip_indices(s, cfg))]
             if cfg.starts == "all":
-                self.items.extend((v["name"], v["row"], [s]) for s in starts)
+                self.items.extend((v["name"], rows, [s]) for s in starts)
             elif starts:
-                self.items.append((v["name"], v["row"], starts))
-        self.every = every
+                self.items.append((v["name"], rows, starts))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -248,9 +258,9 @@ class CachedClips(Dataset):
         return len(self.items)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        name, row, starts = self.items[i]
+        name, frame_rows, starts = self.items[i]
         start = draw_start(starts, self.seed, self.epoch, i)
-        rows = [row + f // self.every for f in clip_indices(start, self.cfg)]
+        rows = [frame_rows[f] for f in clip_indices(start, self.cfg)]
         a = {k: torch.from_numpy(np.ascontiguousarray(v[rows])) for k, v in self.arrays.items()}
         item = {"video": name, "indices": torch.tensor(clip_indices(start, self.cfg)), "boxes": a["boxes"],
                 "scores": a["scores"], "count": a["count"].long(), "masks": a["masks"], "feats": a["feats"]}

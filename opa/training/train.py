@@ -20,7 +20,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from opa import config as config_lib
 from opa.checkpoint import load_checkpoint, load_segmenter_weights, read_torch_file  # noqa: F401 (re-exported)
-from opa.data.clips import ClipDataset, collate_clips, gt_since
+from opa.data.clips import ClipConfig, ClipDataset, collate_clips, gt_since
 from opa.evaluation.prediction import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
 from opa.model import OPA
@@ -291,6 +291,14 @@ def first_stage(cfg: TrainConfig) -> int:
     return 0 if cfg.staged.dynamics_share > 0 else 1
 
 
+def cached_clips(cfg: TrainConfig) -> dict[str, list[ClipConfig]]:
+    """The clips the cached stages read of each split: the cache holds their frames and no others."""
+    train_clips = [cfg.clips]
+    if cfg.staged.dynamics_share > 0:
+        train_clips.append(replace(cfg.clips, horizon=cfg.staged.dynamics_horizon))
+    return {"train": train_clips, "val": [cfg.val_clips]}
+
+
 def cache_every(cfg: TrainConfig) -> int:
     """Stage 1's cached frame step: as set, or the largest that every training and validation clip lands on."""
     if cfg.staged.cache.every:
@@ -377,7 +385,7 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         bound = (cfg.staged.cache.max_share * max_seconds
                  if cfg.staged.cache.max_share is not None and max_seconds is not None else None)
         cache = build_cache(module.model, root, out, replace(cfg.staged.cache, every=cache_every(cfg)), log=log,
-                            max_seconds=bound)
+                            max_seconds=bound, clips=cached_clips(cfg))
         index = read_json(cache / "index.json")
         cache_seconds = float(index["seconds"])
         run_info["cache"] = {"folder": str(cache), "seconds": cache_seconds, "complete": bool(index["complete"]),

@@ -48,6 +48,9 @@ class GeneratorConfig:
         "there to its predicted box (boxes.warp: exact for a box that stays or moves whole pixels), F's "
         "correction added on top, and the frame composed as a residual on that frame (an untrained G with the "
         "boxes held returns it bit for bit). D's predicted mask then trains through L_con only")
+    correct: bool = option(
+        True, "warp: F adds a learnt correction to each warped object (lighting, a turning face); false: the "
+        "object is the warped input alone, so G has nothing trained to blur it with where the motion is unsure")
     pixel_size: int = option(
         0, "features+pixels: the resolution of the pixel crop F corrects and G pastes; 0 = the patch size (14). "
         "A 14 px patch pasted into a 50 px box is a blur before anything moves: 56 keeps the object's detail")
@@ -233,8 +236,10 @@ class Generator(nn.Module):
                 m_seg = F.max_pool2d((m_seg[:, :, 0] > 0.5).float(), k, stride=1, padding=k // 2)[:, :, None] * v
             frame = image.float()[:, None].expand(-1, n, -1, -1, -1)
             moved = warp(torch.cat([frame, m_seg], 2), seg_boxes, dyn_boxes)  # one resampling of both
-            correction = self.to_pixels.correction(dyn_feats.flatten(0, 1), crop(image, seg_boxes, p).float())
-            obj = moved[:, :, :3] + paste(correction, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
+            obj = moved[:, :, :3]
+            if self.cfg.correct:
+                correction = self.to_pixels.correction(dyn_feats.flatten(0, 1), crop(image, seg_boxes, p).float())
+                obj = obj + paste(correction, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
             m_dyn = moved[:, :, 3:] * v
         else:
             m_dyn = paste(dyn_masks.flatten(0, 1)[:, None], dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v

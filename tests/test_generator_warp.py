@@ -57,6 +57,22 @@ def test_an_untrained_warping_g_with_the_boxes_held_returns_the_input_frame_exac
     assert out["M_synth"].abs().sum() == 0
 
 
+def test_without_f_s_correction_a_trained_g_still_returns_held_objects_exactly():
+    # generator.correct=false, refine=false: nothing G learns can blur an object that stays (docs/results.md:
+    # on the quickstart's oracle it scored worse than the default, which learns to hedge).
+    g = Generator(GeneratorConfig(feature_channels=8, appearance="warp", fill="inpaint", correct=False, refine=False))
+    for p in g.parameters():  # as after training: any weights
+        torch.nn.init.normal_(p)
+    image, box, mask = _square_scene()
+    feats = torch.randn(1, 1, 8, 14, 14)
+    valid = torch.ones(1, 1, dtype=torch.bool)
+    assert torch.equal(g(image, box, mask, box, feats, mask, valid)["I_hat"], image)
+    moved = box.clone()
+    moved[..., 0] += 4 / 32
+    out = g(image, box, mask, moved, feats, mask, valid)["I_hat"]
+    assert torch.equal(out[..., 8:16, 12:20], image[..., 8:16, 8:16])  # the square, 4 px right, intact
+
+
 def test_an_object_moved_by_whole_pixels_arrives_intact_and_inpainting_fills_where_it_was():
     image, box, mask = _square_scene()
     g = Generator(GeneratorConfig(feature_channels=8, appearance="warp", fill="inpaint", refine=False))

@@ -47,6 +47,10 @@ model:
 # so about 3200 steps in max_minutes 15. Doubling temporal or spatial made it 2-3 x slower.
 simvp: {spatial: 16, temporal: 64, spatial_layers: 4, translator_layers: 3, kernels: [3, 5, 7, 11], groups: 4,
         lr: 0.001}
+# Random starts: clips.starts=fixed (the paper's clip, frames 4-10) gives the relational, look-blind D with true
+# objects 0.730 / 0.813 x copy-last own / unseen over 3 seeds (random: 0.857 / 0.905), but OPA with the quickstart's
+# segmenter 0.990 / 0.847 and 0.968 / 1.040 over 2 seeds (random: 0.951 / 0.895), and a recording has no common
+# phase to fix a start at (docs/results.md, "Training on the paper's clip").
 clips: {size: 112, starts: random, stride: 2, context: 1, horizon: 3}
 val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
 optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99}

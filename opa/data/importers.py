@@ -533,9 +533,13 @@ def _sources(items: list[tuple[str, Path]], splits_dir: Path | None, cfg: Import
         return [(n, "cvp", p, split_of[p.name]) for n, p in zip(names, listed)], skipped
     stems = [p.stem if kind == "video-file" else p.resolve().name for kind, p in items]
     if split_in_time(cfg, len(items)):
-        return [(n, kind, p, "time") for n, (kind, p) in zip(unique_names(stems), items)], []
+        return [(n, kind, p, IN_TIME) for n, (kind, p) in zip(unique_names(stems), items)], []
     splits = store.assign_splits(len(items), store.parse_splits(cfg.splits), cfg.seed)
     return [(n, kind, p, split) for n, (kind, p), split in zip(unique_names(stems), items, splits)], []
+
+
+# In a source's split slot: not a split, but "its clips are split in time by --splits" (clip_splits).
+IN_TIME = "in time"
 
 
 def split_in_time(cfg: ImportConfig, sources: int) -> bool:
@@ -601,7 +605,7 @@ def import_source(src: str | Path, out: str | Path, cfg: ImportConfig, log: Log 
                 if cfg.clip_length is None:
                     import_whole(out, name, frames, meta, centres, cfg, dataset, log, summary)
                 else:
-                    in_time = clip_splits(kind, path, cfg, log) if split == "time" else None
+                    in_time = clip_splits(kind, path, cfg, log) if split == IN_TIME else None
                     import_clips(out, name, frames, meta, centres, cfg, dataset, log, summary, len(done), in_time)
             except Exception as err:  # one unreadable source must not stop the others
                 _skip(summary, str(path), f"could not be read ({type(err).__name__}: {err})", log)

@@ -188,7 +188,7 @@ class OPAModule(L.LightningModule):
     @property
     def _own(self) -> dict[str, bool]:
         """rollout()'s arguments for the model's own frames: validation judges model.fallback on them."""
-        return {"fallback": False} if hasattr(self.model, "fallback_steps") else {}
+        return {"fallback": False} if isinstance(self.model, OPA) else {}
 
     def on_validation_epoch_start(self) -> None:
         self._val = {"mse": [], "copy": []}
@@ -235,7 +235,7 @@ class OPAModule(L.LightningModule):
             if self._val.get(k):
                 self.log(f"val/{k}", torch.cat(self._val[k]).mean(), rank_zero_only=True)
         self.log("val/mse_copy_last", copy.mean(), rank_zero_only=True)
-        if getattr(getattr(self.model, "cfg", None), "fallback", False):
+        if isinstance(self.model, OPA) and self.model.cfg.fallback:
             before = self.model.fallback_steps()
             now = self.model.set_fallback(mse.mean(0), copy.mean(0))
             if now != before and self.trainer.is_global_zero:

@@ -256,11 +256,18 @@ def test_cache_holds_only_the_frames_its_clips_read(tiny_labels, segmenter_run, 
     # With fixed starts a clip reads 3 of a video's frames: caching the others would spend the bound for nothing.
     model = _model(segmenter_run)
     fixed = ClipConfig(size=64, starts="fixed", start=2, stride=2, context=1, horizon=2)
+    too_long = replace(fixed, stride=4)  # frames 2, 6, 10 of a 10-frame video
     part = build_cache(model, tiny_labels, tmp_path / "part", CacheConfig(every=2), log=QUIET,
-                       clips={"train": [fixed], "val": [fixed]})
+                       clips={"train": [fixed], "val": [too_long]})
     whole = build_cache(model, tiny_labels, tmp_path / "whole", CacheConfig(every=2), log=QUIET)
     assert part.name != whole.name
-    assert all(v["frames"] == [2, 4, 6] for v in read_json(part / "index.json")["videos"])
+    videos = read_json(part / "index.json")["videos"]
+    assert [v["frames"] for v in videos if v["split"] == "train"] == [[2, 4, 6]] * 3
+    assert all(v["frames"] == [] for v in videos if v["split"] == "val")  # no clip fits: nothing cached
+    assert len(CachedClips(part, "val", too_long)) == 0
+    with pytest.raises(ValueError, match="long enough"):
+        build_cache(model, tiny_labels, tmp_path / "none", CacheConfig(every=2), log=QUIET,
+                    clips={"train": [too_long], "val": [too_long]})
     a, b = CachedClips(part, "train", fixed), CachedClips(whole, "train", fixed)
     assert len(a) == len(b) == 3
     for i in range(len(a)):

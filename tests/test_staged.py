@@ -263,7 +263,7 @@ def test_cache_holds_only_the_frames_its_clips_read(tiny_labels, segmenter_run, 
     assert part.name != whole.name
     videos = read_json(part / "index.json")["videos"]
     assert [v["frames"] for v in videos if v["split"] == "train"] == [[2, 4, 6]] * 3
-    assert all(v["frames"] == [] for v in videos if v["split"] == "val")  # no clip fits: nothing cached
+    assert not any(v["split"] == "val" for v in videos)  # no clip fits: nothing of them cached
     assert len(CachedClips(part, "val", too_long)) == 0
     with pytest.raises(ValueError, match="long enough"):
         build_cache(model, tiny_labels, tmp_path / "none", CacheConfig(every=2), log=QUIET,

@@ -147,6 +147,14 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
     videos = cache_order([rec for split in cfg.splits for rec in st.videos(split)], tuple(cfg.splits))
     if not videos:
         raise ValueError(f"{root}: no videos in splits {', '.join(cfg.splits)} to cache")
+    # A video shorter than every clip the stages read has nothing to cache and is left out.
+    listed = [(rec, _frames_of(rec, cfg.every, None if clips is None else clips.get(rec.split))) for rec in videos]
+    listed = [(rec, frames) for rec, frames in listed if frames]
+    if not listed:  # only with clips: every video has a frame 0
+        spans = ", ".join(f"{split}: {max(c.span for c in cs)} frames" for split, cs in (clips or {}).items())
+        raise ValueError(f"{root}: no video of splits {', '.join(cfg.splits)} is long enough for the clips the "
+                         f"cached stages read ({spans})")
+    videos = [rec for rec, _ in listed]
     size, patch = model.image_size, model.cfg.dynamics.patch_size
     channels = model.cfg.dynamics.feature_channels
     oracle = model.oracle
@@ -156,15 +164,10 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
     index: dict[str, Any] = {"key": key, "data": str(root.resolve()), "oracle": oracle, "every": cfg.every,
                              "size": size, "patch": patch, "slots": slots, "videos": [], "complete": False}
     row = 0
-    for rec in videos:
-        frames = _frames_of(rec, cfg.every, None if clips is None else clips.get(rec.split))
+    for rec, frames in listed:
         index["videos"].append({"name": rec.name, "split": rec.split, "row": row, "frames": frames,
                                 "num_frames": rec.num_frames})
         row += len(frames)
-    if not row:  # only with clips: every video has a frame 0
-        spans = ", ".join(f"{split}: {max(c.span for c in cs)} frames" for split, cs in (clips or {}).items())
-        raise ValueError(f"{root}: no video of splits {', '.join(cfg.splits)} is long enough for the clips the "
-                         f"cached stages read ({spans})")
     shapes = {"frames": ((row, size, size, 3), np.uint8), "boxes": ((row, slots, 4), np.float32),
               "scores": ((row, slots), np.float32), "count": ((row,), np.int16),
               "masks": ((row, slots, patch, patch), np.float16),
@@ -182,10 +185,6 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
                   desc="caching detections", dynamic_ncols=True) as bar:
             for vi in range(done, len(videos)):
                 rec, entry = videos[vi], index["videos"][vi]
-                if not entry["frames"]:  # shorter than any clip the stages read: nothing of it is cached
-                    atomic_write_json(progress_path, {"videos_done": vi + 1})
-                    done = vi + 1
-                    continue
                 frames = np.stack([resize_frame(st.read_frame(rec.name, f), size) for f in entry["frames"]])
                 gt = gt_at_frames(st.ground_truth(rec.name), entry["frames"], rec.height, rec.width, size) if oracle else None
                 images = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)
@@ -252,7 +251,7 @@ class CachedClips(Dataset):
             if v["split"] != split:
                 continue
             rows = {f: v["row"] + i for i, f in enumerate(v["frames"])}
-            n = v["num_frames"] if "num_frames" in v else v["frames"][-1] + 1  # caches made before it was kept
+            n = v.get("num_frames", v["frames"][-1] + 1)  # caches made before num_frames was kept
             starts = [s for s in valid_starts(n, cfg) if all(f in rows for f in clip_indices(s, cfg))]
             if cfg.starts == "all":
                 self.items.extend((v["name"], rows, [s]) for s in starts)

@@ -165,9 +165,13 @@ def load_segmenter_weights(model: Any, path: str | Path) -> Path:
         raise ValueError(f"{path}: {KINDS[kind]}, not a segmenter; {_segmenter_instead(path, kind)}")
     saved = blob["config"]
     ours = config_lib.to_dict(model.cfg.segmenter)
-    for key in ("backbone", "image_size"):
-        if key in saved and saved[key] != ours[key]:
-            raise ValueError(f"{path}: segmenter {key} is {saved[key]!r} but the model config says {ours[key]!r}")
+    # The settings that give the weights their shapes (and the frame size they were trained at); a file
+    # older than a setting was made with its default.
+    saved = {**config_lib.to_dict(type(model.cfg.segmenter)()), **saved}
+    for key in ("backbone", "image_size", "box_head_width", "mask_head_width"):
+        if saved[key] != ours[key]:
+            raise ValueError(f"{path}: segmenter {key} is {saved[key]!r} but the model config says {ours[key]!r} "
+                             f"(set model.segmenter.{key}={saved[key]})")
     try:
         model.segmenter.load_state_dict(blob["state_dict"])
     except RuntimeError as err:

@@ -43,7 +43,9 @@ from torchvision.models import MobileNet_V3_Large_Weights, ResNet18_Weights, Res
 from torchvision.models.detection import MaskRCNN, MaskRCNN_ResNet50_FPN_Weights
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import mobilenet_backbone, resnet_fpn_backbone
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.image_list import ImageList
+from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.models.detection.roi_heads import fastrcnn_loss, maskrcnn_loss
 from torchvision.models.detection.rpn import concat_box_prediction_layers
 from torchvision.models.detection.transform import resize_boxes
@@ -105,6 +107,12 @@ class SegmenterConfig:
     proposals_detect: int = option(
         300, "RPN proposals per image scored by the box head in detect() (torchvision: 1000 at 800 px, 150 at 320 px)")
     rois_per_image: int = option(128, "RoIs sampled per image for the box and mask losses (authors: 128)")
+    box_head_width: int = option(
+        1024, "width of the box head's two fully connected layers (torchvision's and the authors': 1024); "
+              "its first layer (256 x 7 x 7 -> width) is the largest matrix product of a CPU training step")
+    mask_head_width: int = option(
+        256, "channels of the mask head's four 3 x 3 convolutions (torchvision's: 256). f_seg, the mask head's "
+             "RoIAlign input, keeps the FPN's 256 channels either way")
     roi_sampling: int = option(2, "RoIAlign samples per bin side (torchvision's 2). On a CPU, RoIAlign's backward "
                                   "is the largest part of a training step; 1 does a quarter of its work, and at "
                                   "112 px a bin spans under one feature cell anyway")
@@ -126,7 +134,11 @@ class SegmenterConfig:
             raise ValueError("anchor_sizes and aspect_ratios must be non-empty and positive")
         if self.backbone != "mobilenet_v3" and len(self.anchor_sizes) != len(_RESNET_LEVELS):
             raise ValueError(f"anchor_sizes needs one size per FPN level ({len(_RESNET_LEVELS)}), got {self.anchor_sizes}")
-        for name in ("proposals_train", "proposals_detect", "rois_per_image", "detections_per_image", "roi_sampling"):
+        if self.init == "coco" and (self.box_head_width, self.mask_head_width) != (1024, 256):
+            raise ValueError(f"init 'coco' needs box_head_width 1024 and mask_head_width 256 (the COCO heads' "
+                             f"shapes), got {self.box_head_width} and {self.mask_head_width}")
+        for name in ("proposals_train", "proposals_detect", "rois_per_image", "detections_per_image", "roi_sampling",
+                     "box_head_width", "mask_head_width"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0.0 < self.nms_thresh <= 1.0:
@@ -485,9 +497,13 @@ def _build_model(cfg: SegmenterConfig) -> MaskRCNN:
         levels = _RESNET_LEVELS
         sizes = tuple((s,) for s in cfg.anchor_sizes)
     pooled = [name for name in levels if name != "pool"]  # RoIs are pooled from the strided levels only
+    box_pool = MultiScaleRoIAlign(featmap_names=pooled, output_size=7, sampling_ratio=cfg.roi_sampling)
+    channels = backbone.out_channels
+    box_out = cfg.box_head_width
+    mask_out = cfg.mask_head_width
     return MaskRCNN(
         backbone,
-        num_classes=2,  # background + "object"
+        num_classes=None,  # the predictors below are for 2: background + "object"
         min_size=cfg.image_size,
         max_size=cfg.image_size,
         size_divisible=cfg.size_divisible,
@@ -497,8 +513,12 @@ def _build_model(cfg: SegmenterConfig) -> MaskRCNN:
         rpn_pre_nms_top_n_test=_PRE_NMS_PER_LEVEL,
         rpn_post_nms_top_n_train=cfg.proposals_train,
         rpn_post_nms_top_n_test=cfg.proposals_train,
-        box_roi_pool=MultiScaleRoIAlign(featmap_names=pooled, output_size=7, sampling_ratio=cfg.roi_sampling),
+        box_roi_pool=box_pool,
+        box_head=TwoMLPHead(channels * box_pool.output_size[0] ** 2, box_out),
+        box_predictor=FastRCNNPredictor(box_out, 2),
         mask_roi_pool=MultiScaleRoIAlign(featmap_names=pooled, output_size=14, sampling_ratio=cfg.roi_sampling),
+        mask_head=MaskRCNNHeads(channels, (mask_out,) * 4, 1),
+        mask_predictor=MaskRCNNPredictor(mask_out, mask_out, 2),
         box_batch_size_per_image=cfg.rois_per_image,
         box_score_thresh=cfg.score_thresholds[-1],
         box_nms_thresh=cfg.nms_thresh,

@@ -2,6 +2,7 @@
 checkpoints survive a kill in the middle of being written, and reading a model needs no training loop."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -110,6 +111,21 @@ def test_segmenter_folder_means_its_segmenter_pt(seg_dir):
     saved = torch.load(seg_dir / "segmenter.pt", weights_only=True)["state_dict"]
     assert all(torch.equal(v, saved[k]) for k, v in model.segmenter.state_dict().items())
 
+
+
+def test_a_segmenter_with_other_head_widths_is_refused_naming_the_setting(tmp_path):
+    # Pre-training with the CPU preset's narrow heads and training a model whose config keeps torchvision's:
+    # the error says which setting differs and what to set, and with it set the weights load.
+    narrow = dataclasses.replace(_cfg().model.segmenter, box_head_width=64, mask_head_width=32)
+    seg = build_segmenter(narrow)
+    torch.save({"config": config_lib.to_dict(narrow), "state_dict": seg.state_dict()}, tmp_path / "segmenter.pt")
+    with pytest.raises(ValueError, match=r"segmenter box_head_width is 64 but the model config says 1024 "
+                                         r"\(set model.segmenter.box_head_width=64\)"):
+        load_segmenter_weights(OPA(_cfg().model), tmp_path / "segmenter.pt")
+    model = OPA(_cfg("model.segmenter.box_head_width=64", "model.segmenter.mask_head_width=32").model)
+    load_segmenter_weights(model, tmp_path / "segmenter.pt")
+    assert model.segmenter.model.roi_heads.box_head.fc6.out_features == 64
+    assert all(torch.equal(v, seg.state_dict()[k]) for k, v in model.segmenter.state_dict().items())
 
 # ---- B: warnings and messages ----------------------------------------------------------
 

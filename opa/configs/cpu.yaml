@@ -18,8 +18,8 @@ precision: auto
 # the features, its motion did not carry over to the unseen look, 2.1 x holding still's centre error).
 staged: {share: 0.7, epoch_steps: 50, cache: {bf16: auto, max_share: 0.25}}
 model:
-  # roi_sampling 1: as configs/pretrain-seg-cpu.yaml trains it (one RoIAlign sample per bin).
-  segmenter: {backbone: resnet18, init: none, image_size: 112, roi_sampling: 1}
+  # The one pre-training trains (configs/pretrain-seg-cpu.yaml includes the same file).
+  segmenter: {include: segmenter-cpu.yaml}
   dynamics: {latent: 64, hidden: 64, layers: 4}
   # Each object and its mask are drawn straight from the last real frame by one warp from its box to the
   # predicted one (appearance warp; F's correction on top), the masks sharpened on the frame's edges (guided)

@@ -4,11 +4,7 @@
 # bf16 autocast and one RoIAlign sample per bin make a step 2.3x faster on a CPU with AMX (1.63 -> 0.72 s)
 # (bench/segmenter.py --data DATA; RoIAlign's backward was the largest part of a step). precision auto:
 # bf16 only where the CPU has bfloat16 units (AMX, AVX512-BF16); without them it is slower than float32.
-segmenter:
-  backbone: resnet18
-  init: none
-  image_size: 112
-  roi_sampling: 1
+segmenter: {include: segmenter-cpu.yaml}
 precision: auto
 steps: 600
 batch_size: 4

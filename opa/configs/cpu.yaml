@@ -16,6 +16,8 @@ precision: auto
 # teaches the oracle's D motion (centre error 0.27-0.45 x holding still's against 0.83): docs/results.md,
 # which gives the overrides that turn it and the relational D on (with model.dynamics.inputs=mask: reading
 # the features, its motion did not carry over to the unseen look, 2.1 x holding still's centre error).
+# With the CPU segmenter heads (quickstart AP50 0.520) that relational D gave OPA 0.951 / 0.876 x copy-last own /
+# unseen over two seeds against this default's 0.971 / 0.909: within the seeds' spread (0.04-0.08), so unchanged.
 staged: {share: 0.7, epoch_steps: 50, cache: {bf16: auto, max_share: 0.25}}
 model:
   # The one pre-training trains (configs/pretrain-seg-cpu.yaml includes the same file).

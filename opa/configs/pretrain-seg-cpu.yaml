@@ -1,5 +1,6 @@
 # Segmenter pre-training for a 2-core CPU: about 22 minutes, self-training included (600 steps: mask AP50
-# on 100 test frames was 0.19, 0.43, 0.63, 0.66, 0.66 at 150, 300, 450, 600, 750 steps; docs/results.md).
+# on 100 test frames was 0.19, 0.43, 0.63, 0.66, 0.66 at 150, 300, 450, 600, 750 steps with torchvision's head
+# sizes, bf16 on a CPU with AMX; docs/results.md). The network itself: segmenter-cpu.yaml.
 # No pretrained weights are on such a machine, so the Mask R-CNN starts from random init.
 # bf16 autocast and one RoIAlign sample per bin make a step 2.3x faster on a CPU with AMX (1.63 -> 0.72 s)
 # (bench/segmenter.py --data DATA; RoIAlign's backward was the largest part of a step). precision auto:

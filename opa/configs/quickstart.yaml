@@ -8,9 +8,10 @@
 # test split and on 16 videos of the unseen look (textures, lights and camera the hard look never draws).
 simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
 unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
-# The segmenter: configs/pretrain-seg-cpu.yaml's, with fewer steps. Its 300 + 100 steps take 4.8 min with bf16
-# on a CPU with AMX and ~21 min in float32 on one without bfloat16 units: max_minutes bounds them (both rounds),
-# so such a machine trains fewer steps, not for longer.
+# The segmenter: configs/pretrain-seg-cpu.yaml's, with fewer steps. With torchvision's head sizes its 300 + 100
+# steps took 4.8 min with bf16 on a CPU with AMX and ~21 min in float32 on one without bfloat16 units; with the
+# CPU heads (segmenter-cpu.yaml) that CPU trained 268 + 72 of them in the bound (mask AP50 0.520, 2026-12-17).
+# max_minutes bounds them (both rounds), so a slower machine trains fewer steps, not for longer.
 pretrain:
   include: pretrain-seg-cpu.yaml
   accelerator: cpu

@@ -17,6 +17,7 @@ import lightning as L
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
+from tqdm import tqdm
 
 from opa import config as config_lib
 from opa.checkpoint import load_checkpoint, load_segmenter_weights, read_torch_file  # noqa: F401 (re-exported)
@@ -109,6 +110,11 @@ class OPAModule(L.LightningModule):
         began = 0 if stage == 0 else (self.stage1_epoch or 0)
         return self.current_epoch - began >= cfg.staged.epochs
 
+    def _say(self, message: str) -> None:
+        """``log_fn`` on a line of its own: the progress bar is cleared first and drawn again after."""
+        with tqdm.external_write_mode():
+            self.log_fn(message)
+
     def _mark_stage(self) -> None:
         self.stage_starts.setdefault(self.stage, {"step": self.global_step, "seconds": self._elapsed() or 0.0})
 
@@ -123,7 +129,7 @@ class OPAModule(L.LightningModule):
             else:
                 self.stage2_epoch = self.current_epoch
                 what = "stage 2 (joint training)"
-            self.log_fn(f"{what} from step {self.global_step}, epoch {self.current_epoch}")
+            self._say(f"{what} from step {self.global_step}, epoch {self.current_epoch}")
             self._mark_stage()
         return self.loaders[self.stage][0]
 
@@ -240,7 +246,7 @@ class OPAModule(L.LightningModule):
             now = self.model.set_fallback(mse.mean(0), copy.mean(0))
             if now != before and self.trainer.is_global_zero:
                 ratio = ", ".join(f"{r:.3f}" for r in (mse.mean(0) / copy.mean(0).clamp(min=1e-12)).tolist())
-                self.log_fn(f"model.fallback: step(s) {now or 'none'} copy the input frame from now on "
+                self._say(f"model.fallback: step(s) {now or 'none'} copy the input frame from now on "
                             f"(validation MSE / copy-last per step {ratio})")
         for k in range(mse.shape[1]):
             self.log(f"val/mse_step{k + 1}", mse[:, k].mean(), rank_zero_only=True)

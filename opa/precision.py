@@ -7,6 +7,10 @@ their config.yaml.
 """
 from __future__ import annotations
 
+import os
+import platform
+from pathlib import Path
+
 import torch
 
 
@@ -26,3 +30,15 @@ def resolve_precision(precision: str, accelerator: str = "auto") -> str:
     if precision != "auto":
         return precision
     return "bf16-mixed" if bf16_native(accelerator) else "32-true"
+
+
+def machine() -> dict[str, object]:
+    """What a run's timings depend on: the CPU's name and cores, whether it has bfloat16 units, the GPU."""
+    cpu = platform.processor() or platform.machine()
+    try:  # Linux names the model in /proc/cpuinfo; platform.processor() is often empty there
+        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "cpu_bf16_units": bf16_native("cpu"),
+            "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}

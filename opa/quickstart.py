@@ -37,6 +37,7 @@ from opa.data.simulate import SimConfig
 from opa.evaluation.ceilings import CEILINGS
 from opa.evaluation.prediction import EvalConfig
 from opa.io import atomic_write_json, read_json
+from opa.precision import machine
 from opa.pseudo_labels import PseudoLabelConfig
 from opa.training.pretrain_seg import PretrainSegConfig
 from opa.training.train import TrainConfig
@@ -120,7 +121,8 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
     history = read_json(state_file).get("runs", []) if state_file.is_file() else []
 
     def save_state(total: float | None = None) -> None:
-        entry = {"started": started, "seconds": timings, **({"total_s": round(total, 1)} if total else {})}
+        entry = {"started": started, "machine": here, "seconds": timings,
+                 **({"total_s": round(total, 1)} if total else {})}
         atomic_write_json(state_file, {"runs": [*history, entry]})
 
     def timed(name: str, fn: Callable[[], Any]) -> Any:
@@ -131,6 +133,7 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
         return result
 
     started = time.strftime("%Y-%m-%dT%H:%M:%S")
+    here = machine()  # the numbers differ by machine kind (bfloat16 units or not): say which ran them
 
     minutes = {"opa": cfg.opa_minutes, "opa-oracle": cfg.oracle_minutes,
                "nofactor": cfg.nofactor_minutes, "nofactor-gt": cfg.nofactor_minutes, "simvp": cfg.simvp_minutes}

@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import json
+import os
 
 from opa import config as config_lib
 from opa.cli import main
+from opa.precision import bf16_native
 from opa.quickstart import QuickstartConfig
 
 TINY_SEG = "{backbone: resnet18, init: none, image_size: 64, proposals_detect: 50, rois_per_image: 32}"
@@ -37,6 +39,10 @@ def test_quickstart_runs_every_stage_then_skips_them(tmp_path, capsys):
     assert "a look training never saw" in first.out
     assert (out / "report.html").is_file() and "copy-last" in (out / "metrics.md").read_text()
     assert "nofactor-gt" in first.out  # the table is printed
+    # Which kind of machine made the timings: with bfloat16 units or without (the numbers differ by kind).
+    ran = json.loads((out / "quickstart.json").read_text())["runs"][0]
+    assert ran["machine"]["cpu_bf16_units"] == bf16_native("cpu") and ran["machine"]["cores"] == os.cpu_count()
+    assert set(ran["seconds"]) >= {"simulate", "pretrain_seg", "train_opa", "report"} and ran["total_s"] > 0
     cfg = config_lib.load(QuickstartConfig, out / "quickstart.yaml")
     assert cfg.pretrain.steps == 2 and cfg.train.model.entities == 3  # the resolved config is kept
 

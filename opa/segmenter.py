@@ -499,8 +499,6 @@ def _build_model(cfg: SegmenterConfig) -> MaskRCNN:
     pooled = [name for name in levels if name != "pool"]  # RoIs are pooled from the strided levels only
     box_pool = MultiScaleRoIAlign(featmap_names=pooled, output_size=7, sampling_ratio=cfg.roi_sampling)
     channels = backbone.out_channels
-    box_out = cfg.box_head_width
-    mask_out = cfg.mask_head_width
     return MaskRCNN(
         backbone,
         num_classes=None,  # the predictors below are for 2: background + "object"
@@ -514,11 +512,11 @@ def _build_model(cfg: SegmenterConfig) -> MaskRCNN:
         rpn_post_nms_top_n_train=cfg.proposals_train,
         rpn_post_nms_top_n_test=cfg.proposals_train,
         box_roi_pool=box_pool,
-        box_head=TwoMLPHead(channels * box_pool.output_size[0] ** 2, box_out),
-        box_predictor=FastRCNNPredictor(box_out, 2),
+        box_head=TwoMLPHead(channels * box_pool.output_size[0] ** 2, cfg.box_head_width),
+        box_predictor=FastRCNNPredictor(cfg.box_head_width, 2),
         mask_roi_pool=MultiScaleRoIAlign(featmap_names=pooled, output_size=14, sampling_ratio=cfg.roi_sampling),
-        mask_head=MaskRCNNHeads(channels, (mask_out,) * 4, 1),
-        mask_predictor=MaskRCNNPredictor(mask_out, mask_out, 2),
+        mask_head=MaskRCNNHeads(channels, (cfg.mask_head_width,) * 4, 1),
+        mask_predictor=MaskRCNNPredictor(cfg.mask_head_width, cfg.mask_head_width, 2),
         box_batch_size_per_image=cfg.rois_per_image,
         box_score_thresh=cfg.score_thresholds[-1],
         box_nms_thresh=cfg.nms_thresh,

@@ -515,6 +515,10 @@ def _nothing_imported(src: Path, out: Path, summary: dict[str, list], before: st
     raise ValueError(f"{src}: nothing imported ({why}); {where}")
 
 
+# In a source's split slot: not a split, but "its clips are split in time by --splits" (clip_splits).
+IN_TIME = "in time"
+
+
 def _sources(items: list[tuple[str, Path]], splits_dir: Path | None, cfg: ImportConfig,
              log: Log) -> tuple[list[tuple[str, str, Path, str]], list[dict[str, str]]]:
     """(name, kind, path, split) of every source video, plus those skipped for having no split."""
@@ -536,10 +540,6 @@ def _sources(items: list[tuple[str, Path]], splits_dir: Path | None, cfg: Import
         return [(n, kind, p, IN_TIME) for n, (kind, p) in zip(unique_names(stems), items)], []
     splits = store.assign_splits(len(items), store.parse_splits(cfg.splits), cfg.seed)
     return [(n, kind, p, split) for n, (kind, p), split in zip(unique_names(stems), items, splits)], []
-
-
-# In a source's split slot: not a split, but "its clips are split in time by --splits" (clip_splits).
-IN_TIME = "in time"
 
 
 def split_in_time(cfg: ImportConfig, sources: int) -> bool:

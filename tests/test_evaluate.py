@@ -35,6 +35,24 @@ def _eval_cfg(**kw) -> P.EvalConfig:
     return P.EvalConfig(clips=CLIPS, split="train", batch_size=2, samples=2, **kw)
 
 
+# ---- MSE over copy-last -------------------------------------------------------------------
+
+def test_ratio_to_copy_last_has_a_standard_error_paired_by_clip():
+    base = torch.tensor([[1.0, 2.0], [3.0, 4.0], [2.0, 6.0]])
+    same = P.ratio_summary(base, base)
+    assert same["ratio"] == pytest.approx(1.0) and same["stderr"] == pytest.approx(0.0, abs=1e-12)
+    # Half of copy-last's error on every clip: exactly 0.5, however much the clips differ from each other.
+    half = P.ratio_summary(0.5 * base, base)
+    assert [s["ratio"] for s in half["per_step"]] == pytest.approx([0.5, 0.5])
+    assert half["stderr"] == pytest.approx(0.0, abs=1e-12)
+    # By hand: step 1 m = (1, 2, 2), c = (1, 3, 2): R = 5/6, d = m - R c = (1/6, -1/2, 1/3),
+    # std(d) = sqrt(((1/6)^2 + (1/2)^2 + (1/3)^2) / 2), stderr = std(d) / (sqrt(3) * 2).
+    model = torch.tensor([[1.0, 2.0], [2.0, 4.0], [2.0, 6.0]])
+    step1 = P.ratio_summary(model, base)["per_step"][0]
+    assert step1["ratio"] == pytest.approx(5 / 6)
+    assert step1["stderr"] == pytest.approx(math.sqrt((1 / 36 + 1 / 4 + 1 / 9) / 2) / (math.sqrt(3) * 2))
+
+
 # ---- ceilings ----------------------------------------------------------------------------
 
 def _moving_square(shift: int = 6):
@@ -216,7 +234,11 @@ def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs
     rep = evaluate_run(tiny_labels, runs / "nofactor", ["copy-last", "gt-shift", "gt-shift-fill"], tmp_path / "c",
                        _eval_cfg(), log=QUIET)["report"]["models"]
     assert rep["gt-shift-fill"]["mse"]["mean"] < rep["gt-shift"]["mse"]["mean"] < rep["copy-last"]["mse"]["mean"]
-    assert "| gt-shift | MSE / copy-last |" in (tmp_path / "c" / "metrics.md").read_text()
+    paired = rep["gt-shift"]["mse_vs_copy_last"]
+    assert paired["ratio"] == pytest.approx(rep["gt-shift"]["mse"]["mean"] / rep["copy-last"]["mse"]["mean"])
+    assert paired["stderr"] > 0 and len(paired["per_step"]) == CLIPS.horizon
+    assert re.search(r"\| gt-shift \| MSE / copy-last \| \d\.\d{3} ± \d\.\d{3} \|",
+                     (tmp_path / "c" / "metrics.md").read_text())
     # static: the evaluated model again, its D's boxes held, scored beside it on the same objects.
     import opa.evaluation.run as run_mod
 

@@ -257,6 +257,24 @@ def _summary(values: torch.Tensor) -> dict[str, Any]:
     return {"per_step": [{"mean": a, "stderr": b} for a, b in per_step], "mean": mean, "stderr": se}
 
 
+def ratio_summary(model: torch.Tensor, base: torch.Tensor) -> dict[str, Any]:
+    """A model's MSE over a baseline's on the same clips, (N, K) each: per step and over the steps, the
+    ratio of the means R = mean(m) / mean(c) with its standard error paired by clip (the ratio estimator's
+    delta method: std(m_i - R c_i) / (sqrt(N) mean(c))), so whether a model is below copy-last is read
+    against the spread of the clips both were scored on, not of each alone."""
+    def one(m: torch.Tensor, c: torch.Tensor) -> dict[str, float | None]:
+        cm = float(c.mean())
+        if cm <= 0:
+            return {"ratio": None, "stderr": None}
+        r = float(m.mean()) / cm
+        se = float((m - r * c).std(unbiased=True)) / (math.sqrt(m.numel()) * cm) if m.numel() > 1 else float("nan")
+        return {"ratio": r, "stderr": se}
+
+    model, base = model.double(), base.double()
+    return {"per_step": [one(model[:, k], base[:, k]) for k in range(model.shape[1])],
+            **one(model.mean(1), base.mean(1))}
+
+
 def _list_summary(values: list[float]) -> dict[str, Any]:
     if not values:
         return {"mean": None, "stderr": None, "n": 0}
@@ -384,6 +402,9 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 entry[metric] = _summary(torch.cat(values[name][metric]).double())
         if sharp[name]:
             entry["sharpness"] = sharpness_summary(sharp[name], sharp_truth)
+        if "copy-last" in models and name != "copy-last" and values[name]["mse"]:
+            entry["mse_vs_copy_last"] = ratio_summary(torch.cat(values[name]["mse"]),
+                                                      torch.cat(values["copy-last"]["mse"]))
         if name in objects:
             o = objects[name]
             entry["objects"] = {
@@ -397,6 +418,9 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
         steps_copied = getattr(models[name], "fallback_steps", lambda: [])()
         if steps_copied:  # model.fallback: never silent
             entry["fallback_steps"] = steps_copied
+        scales = getattr(models[name], "motion_scales", lambda k: [])(clips.horizon)
+        if scales:  # model.fit_motion: likewise
+            entry["motion_scales"] = scales
         report["models"][name] = entry
     return report, draw
 
@@ -435,7 +459,13 @@ def metric_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     base = models.get("copy-last", {}).get("mse")
     if base is not None:
         for name, v in models.items():
-            if name != "copy-last" and "mse" in v:
+            if name == "copy-last" or "mse" not in v:
+                continue
+            paired = v.get("mse_vs_copy_last")
+            if paired:  # with the stderr paired by clip
+                cell = lambda s: f"{fmt(s['ratio'], 3)} ± {fmt(s['stderr'], 3)}"  # noqa: E731
+                rows.append([name, "MSE / copy-last"] + [cell(s) for s in paired["per_step"]] + [cell(paired)])
+            else:  # a report from before the paired errors
                 ratio = lambda a, b: fmt(a["mean"] / b["mean"] if b["mean"] else None, 3)  # noqa: E731
                 rows.append([name, "MSE / copy-last"] + [ratio(a, b) for a, b in zip(v["mse"]["per_step"],
                                                                                    base["per_step"])]
@@ -477,6 +507,9 @@ def format_table(report: dict[str, Any], markdown: bool = True) -> str:
         if v.get("fallback_steps"):
             lines.append(f"{n}: step(s) {', '.join(map(str, v['fallback_steps']))} are the input frame "
                          f"(model.fallback: its validation MSE there was above copy-last's)")
+        if v.get("motion_scales"):
+            lines.append(f"{n}: each step's motion is D's scaled by {', '.join(f'{x:g}' for x in v['motion_scales'])} "
+                         f"(model.fit_motion: the scales of least validation MSE)")
     obj = {n: v["objects"] for n, v in models.items() if "objects" in v}
     if obj:
         lines += ["", "Objects (matched to ground truth at the input frame, IoU >= 0.5): centre error in pixels "

@@ -60,6 +60,10 @@ class GeneratorConfig:
         "2010), so a pasted edge follows the object's outline; footprint: made binary (> 0.5) and grown by "
         "footprint_grow px, so an object takes its anti-aliased edge along and the hole it leaves is whole (a "
         "soft mask leaves part of the old edge behind, a ghost outline); guided+footprint: both, in that order")
+    mask_size: int = option(
+        14, "the resolution of the input-frame masks G pastes at their boxes (M_seg, Eq. 4) and, with warp, moves: "
+        "14 = D's patch masks (the authors'); 28 = Mask R-CNN's own 28 x 28 masks, so a pasted edge follows the "
+        "object's outline in a 50 px box rather than a 14 px blur of it (D still reads 14)")
     footprint_grow: int = option(1, "mask_edges footprint: pixels the binary mask grows by")
     guided_radius: int = option(2, "mask_edges guided: the filter's window radius in pixels")
     guided_eps: float = option(1e-3, "mask_edges guided: its regulariser (intensity variance below it is smoothed)")
@@ -212,7 +216,8 @@ class Generator(nn.Module):
     def forward(self, image: torch.Tensor, seg_boxes: torch.Tensor, seg_masks: torch.Tensor,
                 dyn_boxes: torch.Tensor, dyn_feats: torch.Tensor, dyn_masks: torch.Tensor,
                 valid: torch.Tensor) -> dict[str, Any]:
-        """image I^t (B, 3, H, W); boxes (B, N, 4) normalised cxcywh; masks (B, N, P, P); feats (B, N, C, P, P).
+        """image I^t (B, 3, H, W); boxes (B, N, 4) normalised cxcywh; masks (B, N, P, P); feats (B, N, C, P, P);
+        ``seg_masks`` at any resolution (generator.mask_size).
 
         Returns every part of Eqs. 4-9: ``I_hat``, ``I_un``, ``I_obj``, ``I_back``, ``I_synth``,
         ``M_back``, ``M_synth``, ``M_dyn`` (B, N, 1, H, W), ``M_seg``.

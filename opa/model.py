@@ -64,6 +64,11 @@ class ModelConfig:
         "segmenter's unsure detections teach D motion that is association noise")
     association: Literal["nearest", "hungarian"] = option(
         "nearest", "nearest: each entity takes the nearest detection (the authors'); hungarian: one-to-one")
+    targets: Literal["predicted", "tracked"] = option(
+        "predicted", "what a future frame's detections are associated with to give L_con's targets: predicted = "
+        "D's predicted box (the authors'), so a D that moves a box next to another object is taught that object's "
+        "motion; tracked = the entity's target at the step before (its box in the input frame at the first), so "
+        "the targets follow the objects whatever D predicts")
     gate: float | None = option(0.25, "hungarian: leave pairs farther apart than this (image fraction) unmatched")
     freeze_segmenter: bool = option(False, "keep the segmenter fixed in joint training (off: it trains, as the paper)")
     velocity_gate: float = option(
@@ -73,10 +78,25 @@ class ModelConfig:
         False, "do no harm: at each predicted step where the last validation's MSE was above copy-last's, the "
         "predicted frame is the input frame (boxes and masks stay D's); which steps is saved with the model, said "
         "at every validation and in every evaluation")
+    fit_motion: bool = option(
+        False, "at each validation, each predicted step's box motion (from the input frame's box) is scaled by "
+        "the value of motion_grid whose validation MSE is least, a shrinkage that D's first step in particular "
+        "needs: from one frame it cannot tell a block at rest from one already falling. D's own rollout is "
+        "unchanged; the scaled boxes are what G draws and what the model reports. Saved with the model, said at "
+        "every validation and in every evaluation. Needs copy_from: input")
+    motion_grid: tuple[float, ...] = option(
+        (0.0, 0.25, 0.5, 0.75, 1.0), "fit_motion: the scales tried (0: every box held where it was found)")
     copy_from: Literal["previous", "input"] = option(
         "previous", "the frame G copies background and object pixels from at each step: previous = the previous "
         "predicted frame (Eq. 7 read literally, the paper); input = the last real frame, with the objects' boxes "
         "and masks in it, so blur does not compound over the rollout")
+
+    def __post_init__(self) -> None:
+        if self.fit_motion and self.copy_from != "input":
+            raise ValueError("fit_motion scales each step's motion from the input frame's boxes, so it needs "
+                             "copy_from: input (set model.copy_from=input or model.fit_motion=false)")
+        if self.fit_motion and not self.motion_grid:
+            raise ValueError("fit_motion needs at least one scale in motion_grid")
 
 
 @dataclass
@@ -89,6 +109,13 @@ class Entities:
     valid: torch.Tensor  # (B, N) bool
     scores: torch.Tensor  # (B, N)
     velocity: torch.Tensor | None = None  # (B, N, 2) centres' last motion; None at the input frame (at rest)
+    # (B, N, R, R): the masks G draws, at generator.mask_size when it is not P; None: ``masks``.
+    shapes: torch.Tensor | None = None
+
+    @property
+    def drawn(self) -> torch.Tensor:
+        """The masks G pastes at the boxes: ``shapes`` where kept, else the patch masks."""
+        return self.masks if self.shapes is None else self.shapes
 
 
 @dataclass
@@ -101,7 +128,7 @@ class FrameObjects:
 
     boxes: torch.Tensor  # (B, T, D, 4) xyxy pixels
     scores: torch.Tensor  # (B, T, D); for ground truth 1 where the object is visible
-    masks: torch.Tensor  # (B, T, D, P, P) probabilities, at the patch resolution
+    masks: torch.Tensor  # (B, T, D, R, R) probabilities, R = max(patch, generator.mask_size)
     feats: torch.Tensor  # (B, T, D, C, P, P)
     count: torch.Tensor  # (B, T) slots in use
 
@@ -125,12 +152,13 @@ def patch_mask(masks28: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(masks28[:, None], size=(size, size), mode="bilinear", align_corners=False)[:, 0]
 
 
-def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: int, min_score: float = 0.0
-                    ) -> Entities:
+def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: int, min_score: float = 0.0,
+                    shape: int = 0) -> Entities:
     """The top ``n`` detections of each image by score, padded with invalid entities.
 
     Detections scoring below ``min_score`` become invalid entities too (an image may have none:
-    G then copies it as it is).
+    G then copies it as it is). ``shape`` > 0 and not ``patch``: the masks are also kept at that
+    resolution as the entities' ``shapes`` (what G draws, generator.mask_size).
     """
     b = len(dets)
     ref = dets[0].features
@@ -141,6 +169,7 @@ def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: 
     boxes[..., 2:] = 0.1  # padding: a small box, never drawn (valid is False)
     feats = ref.new_zeros(b, n, c, patch, patch, dtype=torch.float32)
     masks = ref.new_zeros(b, n, patch, patch, dtype=torch.float32)
+    shapes = ref.new_zeros(b, n, shape, shape, dtype=torch.float32) if shape and shape != patch else None
     valid = torch.zeros(b, n, dtype=torch.bool, device=ref.device)
     scores = ref.new_zeros(b, n, dtype=torch.float32)
     for i, d in enumerate(dets):
@@ -151,9 +180,11 @@ def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: 
         boxes[i, :k] = xyxy_to_cxcywh(d.boxes[order].float(), image_size)
         feats[i, :k] = d.features[order].float()
         masks[i, :k] = patch_mask(d.masks[order], patch).float()
+        if shapes is not None:
+            shapes[i, :k] = patch_mask(d.masks[order], shape).float()
         valid[i, :k] = d.scores[order].detach() >= min_score
         scores[i, :k] = d.scores[order].detach().float()
-    return Entities(boxes, feats, masks, valid, scores)
+    return Entities(boxes, feats, masks, valid, scores, shapes=shapes)
 
 
 def _gt_at(gt: dict[str, torch.Tensor], t: int, n: int, image_size: int, order: torch.Tensor | None = None
@@ -209,10 +240,14 @@ class OPA(nn.Module):
             self.segmenter.requires_grad_(False)
         # Step k+1 copies the input frame where copy_steps[k] (model.fallback, set by validation).
         self.register_buffer("copy_steps", torch.zeros(MAX_STEPS, dtype=torch.bool))
+        # Step k+1 scales its boxes' motion by motion_scale[k] (model.fit_motion, set by validation).
+        self.register_buffer("motion_scale", torch.ones(MAX_STEPS))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # Checkpoints from before model.fallback hold no copy_steps: none of their steps falls back.
+        # Checkpoints from before model.fallback hold no copy_steps: none of their steps falls back;
+        # from before model.fit_motion no motion_scale: every step moves as D says.
         state_dict.setdefault(prefix + "copy_steps", torch.zeros_like(self.copy_steps))
+        state_dict.setdefault(prefix + "motion_scale", torch.ones_like(self.motion_scale))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def set_fallback(self, model_mse: torch.Tensor, copy_mse: torch.Tensor) -> list[int]:
@@ -227,9 +262,40 @@ class OPA(nn.Module):
         """The predicted steps (1-based) that copy the input frame (model.fallback); [] when off."""
         return [k + 1 for k in torch.nonzero(self.copy_steps).flatten().tolist()] if self.cfg.fallback else []
 
+    def set_motion_scales(self, mse: torch.Tensor) -> list[float]:
+        """model.fit_motion: ``mse`` (G, K) is the validation MSE of each step with every box's motion
+        scaled by ``motion_grid[g]``; each step takes the scale of least MSE from now on. Returns them."""
+        grid = torch.tensor(self.cfg.motion_grid, dtype=self.motion_scale.dtype)
+        best = grid[mse.cpu().argmin(0)]
+        self.motion_scale.fill_(1.0)
+        self.motion_scale[: len(best)] = best[:MAX_STEPS]
+        return self.motion_scales(len(best))
+
+    def motion_scales(self, steps: int) -> list[float]:
+        """The scales of the first ``steps`` steps' motion (model.fit_motion); [] when off."""
+        return self.motion_scale[:steps].tolist() if self.cfg.fit_motion else []
+
+    def _scales(self, steps: int, motion_scale: float | None) -> list[float] | None:
+        """Per-step motion scales of a rollout: ``motion_scale`` at every step when given (validation tries
+        each of motion_grid so), else the fitted ones with model.fit_motion, else None (D's motion)."""
+        if motion_scale is not None:
+            return [motion_scale] * steps
+        return self.motion_scale[:steps].tolist() if self.cfg.fit_motion else None
+
     @property
     def image_size(self) -> int:
         return self.cfg.segmenter.image_size
+
+    @property
+    def mask_resolution(self) -> int:
+        """The resolution a cache keeps the objects' masks at: D's patch, or G's mask_size where finer."""
+        return max(self.cfg.dynamics.patch_size, self.cfg.generator.mask_size)
+
+    @property
+    def _shape(self) -> int:
+        """select_entities' ``shape``: G's mask_size where it differs from D's patch, else 0 (none kept)."""
+        m = self.cfg.generator.mask_size
+        return 0 if m == self.cfg.dynamics.patch_size else m
 
     def encode(self, image: torch.Tensor, targets: list[dict[str, torch.Tensor]] | None = None
                ) -> tuple[Entities, dict[str, torch.Tensor]]:
@@ -245,7 +311,7 @@ class OPA(nn.Module):
     def _entities_of(self, dets: Sequence[Detections]) -> Entities:
         """:func:`select_entities` with this model's N, size, patch and ``min_score``."""
         return select_entities(dets, self.cfg.entities, self.image_size, self.cfg.dynamics.patch_size,
-                               self.cfg.min_score)
+                               self.cfg.min_score, self._shape)
 
     def _earlier_entities(self, image: torch.Tensor) -> Entities:
         """Entities of the context frame before the input, as the future frames' targets are found: no
@@ -263,22 +329,32 @@ class OPA(nn.Module):
         feats, _ = self.segmenter.patches(image, list(xyxy))
         feats = feats.view(b, n, *feats.shape[1:]).float()  # float32 under bf16 autocast too, as select_entities
         m = crop(masks.flatten(0, 1)[:, None], boxes.flatten(0, 1)[:, None], p).view(b, n, p, p)
-        ent = Entities(boxes, feats * vis[..., None, None, None], m * vis[..., None, None], vis, vis.float())
+        shapes = None
+        if self._shape:
+            r = self._shape
+            shapes = crop(masks.flatten(0, 1)[:, None], boxes.flatten(0, 1)[:, None], r).view(b, n, r, r)
+            shapes = shapes * vis[..., None, None]
+        ent = Entities(boxes, feats * vis[..., None, None, None], m * vis[..., None, None], vis, vis.float(),
+                       shapes=shapes)
         return ent, order
 
-    def step(self, image: torch.Tensor, state: Entities, source: Entities | None = None
+    def step(self, image: torch.Tensor, state: Entities, source: Entities | None = None, scale: float = 1.0
              ) -> tuple[Entities, dict[str, Any]]:
         """One predicted step: D on the entities (Eq. 1), then G (Eq. 3) from the image I^t.
 
         ``source`` are the entities as they lie in ``image`` (where G takes background and
         object pixels from); by default ``state`` itself, the paper's I^t and x_seg^t.
+        ``scale`` (model.fit_motion) scales the boxes' change from ``source``'s for what G draws
+        and the step reports; the returned state is D's own.
         """
         source = state if source is None else source
         nxt = self.advance(state)
         boxes, feats, masks = nxt.boxes, nxt.feats, nxt.masks
+        if scale != 1.0:
+            boxes = source.boxes + scale * (boxes - source.boxes)
         if not self.cfg.loss.pred_trains_dynamics:
             boxes, feats, masks = boxes.detach(), feats.detach(), masks.detach()
-        out = self.generator(image, source.boxes, source.masks, boxes, feats, masks, state.valid)
+        out = self.generator(image, source.boxes, source.drawn, boxes, feats, masks, state.valid)
         out.update({"boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
                     "feats": feats, "valid": state.valid, "scores": state.scores})
         return nxt, out
@@ -292,11 +368,14 @@ class OPA(nn.Module):
     takes_history = True
 
     def rollout(self, image: torch.Tensor, steps: int, gt: dict[str, torch.Tensor] | None = None,
-                history: torch.Tensor | None = None, fallback: bool = True) -> list[dict[str, Any]]:
+                history: torch.Tensor | None = None, fallback: bool = True, motion_scale: float | None = None
+                ) -> list[dict[str, Any]]:
         """From one frame (B, 3, S, S), ``steps`` predicted frames; each predicted frame feeds the next step.
 
         With model.fallback (and ``fallback``; validation, which decides it, turns it off) the steps
         of :meth:`fallback_steps` return the input frame as ``I_hat``, ``out["fallback"]`` True.
+        With model.fit_motion each step's motion is scaled by its fitted scale, or by
+        ``motion_scale`` at every step when given (validation fits the scales so).
 
         ``history`` (B, C-1, 3, S, S): the context frames before ``image``, oldest first; the
         entities then start with the centre motion observed from the last of them
@@ -314,7 +393,7 @@ class OPA(nn.Module):
             state, _ = self.encode(image)
             if c0:
                 state = self.observe_velocity(state, self._earlier_entities(history[:, -1]))
-        outs = self._roll(image, state, steps)
+        outs = self._roll(image, state, steps, scales=self._scales(steps, motion_scale))
         copied = set(self.fallback_steps()) if fallback else set()
         for k, out in enumerate(outs, 1):
             if k in copied:
@@ -342,18 +421,20 @@ class OPA(nn.Module):
         return replace(state, velocity=velocity.detach().float())
 
     def _roll(self, image: torch.Tensor, state: Entities, steps: int,
-              on_step: Callable[[int, Entities, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+              on_step: Callable[[int, Entities, dict[str, Any]], None] | None = None,
+              scales: Sequence[float] | None = None) -> list[dict[str, Any]]:
         """``steps`` predicted frames from the entities ``state`` of the real frame ``image``.
 
         ``copy_from`` says what G copies from at each step: the previous prediction and the
         entities there (the paper), or the real frame and the entities as found in it.
-        ``on_step(k, state, out)`` sees every step (the losses use it).
+        ``on_step(k, state, out)`` sees every step (the losses use it). ``scales[k-1]`` scales
+        step k's motion from the input frame's boxes (model.fit_motion; copy_from input only).
         """
         real, first = image, state
         outs = []
         for k in range(1, steps + 1):
             if self.cfg.copy_from == "input":
-                state, out = self.step(real, state, source=first)
+                state, out = self.step(real, state, source=first, scale=1.0 if scales is None else scales[k - 1])
             else:
                 state, out = self.step(image, state)
             if on_step is not None:
@@ -431,8 +512,9 @@ class OPA(nn.Module):
             # The real future frames' detections only pick targets: one batched pass, no gradient.
             future = self.segmenter.detect_targets(frames[:, context:].flatten(0, 1)) if k_steps else []
 
-            def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+            def found_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
                 return self._future_targets([future[i * k_steps + (k - 1)] for i in range(b)], pred)
+            targets_at = self._tracked(found_at, state)
         seg_terms = [seg] if seg else []
         if use_seg and lc.seg_frames == "all":
             seg_terms += [self.segmenter.losses(frames[:, c0 + k], targets[c0 + k]) for k in range(1, k_steps + 1)]
@@ -455,21 +537,40 @@ class OPA(nn.Module):
         """
         state, order = self._cached_entities(objects, context)
         return self.prediction_losses(frames[:, context - 1:], state,
-                                      self._cached_targets(objects.since(context - 1), order))
+                                      self._cached_targets(objects.since(context - 1), order, state))
 
-    def _cached_targets(self, objects: FrameObjects, order: torch.Tensor | None
+    def _tracked(self, found_at: Callable[[int, Entities], dict[str, torch.Tensor]], start: Entities
+                 ) -> Callable[[int, Entities], dict[str, torch.Tensor]]:
+        """``found_at`` (detections associated with the entities it is given) as model.targets says: with D's
+        predicted entities, or (tracked) with the entities where their targets were a step before, starting
+        from ``start``, the input frame's; an entity whose object was not found keeps its last box. Steps
+        must come in order 1, 2, ..."""
+        if self.cfg.targets == "predicted":
+            return found_at
+        last = start.boxes.detach().float()
+
+        def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+            nonlocal last
+            tgt = found_at(k, replace(pred, boxes=last))
+            last = torch.where(tgt["matched"][..., None], tgt["boxes"], last)
+            return tgt
+        return targets_at
+
+    def _cached_targets(self, objects: FrameObjects, order: torch.Tensor | None, start: Entities
                         ) -> Callable[[int, Entities], dict[str, torch.Tensor]]:
         """``targets_at(k, predicted)`` of :meth:`prediction_losses` from cached frame k's objects: the
-        detections associated with the predicted entities, or the oracle's same ground-truth objects."""
+        detections associated with the entities (:meth:`_tracked`), or the oracle's same ground-truth
+        objects; ``start`` are the entities of the input frame."""
         if self.oracle:
             assert order is not None
 
             def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
-                ent = _slots(objects, k, order, self.image_size)
+                ent = _slots(objects, k, order, self.image_size, self.cfg.dynamics.patch_size, self._shape)
                 return {"boxes": ent.boxes, "feats": ent.feats, "masks": ent.masks, "matched": ent.valid}
         else:
-            def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+            def found_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
                 return self._future_targets(objects.detections(k), pred)
+            targets_at = self._tracked(found_at, start)
         return targets_at
 
     def dynamics_losses(self, objects: FrameObjects, context: int = 1) -> dict[str, torch.Tensor]:
@@ -483,7 +584,7 @@ class OPA(nn.Module):
         lc = self.cfg.loss
         state, order = self._cached_entities(objects, context)
         first = state
-        targets_at = self._cached_targets(objects.since(context - 1), order)
+        targets_at = self._cached_targets(objects.since(context - 1), order, state)
         box, patch, static = [], [], []
         for k in range(1, objects.boxes.shape[1] - context + 1):
             state = self.advance(state)
@@ -499,10 +600,11 @@ class OPA(nn.Module):
         terms["L"] = lc.c1 * terms["L_con"]
         return terms
 
-    def cached_rollout(self, image: torch.Tensor, objects: FrameObjects, steps: int, context: int = 1
-                       ) -> list[dict[str, Any]]:
+    def cached_rollout(self, image: torch.Tensor, objects: FrameObjects, steps: int, context: int = 1,
+                       motion_scale: float | None = None) -> list[dict[str, Any]]:
         """:meth:`rollout` with the input frame's (clip frame ``context`` - 1) objects read from a stage-1 cache."""
-        return self._roll(image, self._cached_entities(objects, context)[0], steps)
+        return self._roll(image, self._cached_entities(objects, context)[0], steps,
+                          scales=self._scales(steps, motion_scale))
 
     def _cached_entities(self, objects: FrameObjects, context: int = 1) -> tuple[Entities, torch.Tensor | None]:
         """Entities of cached frame ``context`` - 1 as :meth:`encode` (top N by score) or :meth:`encode_gt`
@@ -515,8 +617,9 @@ class OPA(nn.Module):
         valid = torch.arange(objects.boxes.shape[2], device=objects.boxes.device)[None] < objects.count[:, :1]
         order = largest_visible({"boxes": objects.boxes, "visible": objects.scores > 0, "valid": valid},
                                 t, self.cfg.entities)
-        state = _slots(objects, t, order, self.image_size)
-        return (self.observe_velocity(state, _slots(objects, t - 1, order, self.image_size), order) if t
+        p, r = self.cfg.dynamics.patch_size, self._shape
+        state = _slots(objects, t, order, self.image_size, p, r)
+        return (self.observe_velocity(state, _slots(objects, t - 1, order, self.image_size, p, r), order) if t
                 else state), order
 
     def prediction_losses(self, frames: torch.Tensor, state: Entities,
@@ -567,9 +670,14 @@ def _consistency(pred: Entities, tgt: dict[str, torch.Tensor]) -> tuple[torch.Te
     return (box_err * w).sum() / denom, (patch_err * w).sum() / denom
 
 
-def _slots(objects: FrameObjects, t: int, order: torch.Tensor, image_size: int) -> Entities:
-    """Entities from fixed object slots ``order`` (B, N; -1 empty) of cached frame ``t`` (the oracle's)."""
+def _slots(objects: FrameObjects, t: int, order: torch.Tensor, image_size: int, patch: int, shape: int = 0
+           ) -> Entities:
+    """Entities from fixed object slots ``order`` (B, N; -1 empty) of cached frame ``t`` (the oracle's):
+    patch masks at ``patch``, and with ``shape`` also at that resolution (select_entities' ``shapes``)."""
     boxes, vis = _slot_boxes(objects.boxes[:, t].float(), objects.scores[:, t] > 0, order, image_size)
     feats = _take(objects.feats[:, t], order).float() * vis[..., None, None, None]
-    masks = _take(objects.masks[:, t], order).float() * vis[..., None, None]
-    return Entities(boxes, feats, masks, vis, vis.float())
+    stored = _take(objects.masks[:, t], order).float() * vis[..., None, None]
+    b, n = order.shape
+    masks = patch_mask(stored.flatten(0, 1), patch).view(b, n, patch, patch)
+    shapes = patch_mask(stored.flatten(0, 1), shape).view(b, n, shape, shape) if shape else None
+    return Entities(boxes, feats, masks, vis, vis.float(), shapes=shapes)

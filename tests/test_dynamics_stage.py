@@ -161,3 +161,35 @@ def test_unsure_future_detections_are_no_targets(floor, matched):
     tgt = model._future_targets(dets, pred)
     assert tgt["matched"][0].tolist() == matched
     assert torch.allclose(tgt["boxes"][0, 0, :2], torch.tensor([0.22, 0.2]), atol=1e-5)
+
+
+@pytest.mark.parametrize("targets", ["predicted", "tracked"])
+def test_tracked_targets_follow_the_objects_whatever_d_predicts(targets, monkeypatch):
+    """Two resting blocks side by side and a D that pushes every box onto its neighbour: associated with
+    D's predicted boxes, the left block's target becomes the right block (its wrong motion rewarded);
+    tracked, every target stays on its own block, so holding still is right and the push is all error."""
+    model = OPA(_cfg(f"model.targets={targets}").model, load_init=False)
+    s = model.image_size
+    centres = torch.tensor([[0.3, 0.5], [0.5, 0.5]]) * s
+    xyxy = torch.cat([centres - 0.05 * s, centres + 0.05 * s], 1)
+    t = 3
+    c = model.cfg.dynamics.feature_channels
+    objects = FrameObjects(boxes=xyxy.expand(1, t, 2, 4).clone(), scores=torch.full((1, t, 2), 0.95),
+                           masks=torch.ones(1, t, 2, 14, 14), feats=torch.zeros(1, t, 2, c, 14, 14),
+                           count=torch.full((1, t), 2))
+    real = model.dynamics.forward
+
+    def pushed(boxes, feats, masks, valid, velocity=None):
+        b, f, m = real(boxes, feats, masks, valid, velocity)
+        return b + torch.tensor([0.2, 0.0, 0.0, 0.0]), f, m  # every box 0.2 of the image to the right
+
+    monkeypatch.setattr(model.dynamics, "forward", pushed)
+    with torch.no_grad():
+        terms = model.dynamics_losses(objects)
+    if targets == "tracked":
+        assert float(terms["L_con_box_static"]) == pytest.approx(0.0, abs=1e-10)
+        # Step 1 pushed 0.2, step 2 0.4 from where the blocks rest: (0.04 + 0.16) / 2.
+        assert float(terms["L_con_box"]) == pytest.approx(0.1, abs=1e-5)
+    else:
+        assert float(terms["L_con_box_static"]) > 0  # holding still is scored against the wrong block
+        assert float(terms["L_con_box"]) < 0.1

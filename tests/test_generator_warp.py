@@ -151,3 +151,24 @@ def test_an_untrained_warping_oracle_with_d_s_boxes_held_predicts_copy_last():
         outs = model.rollout(image, 3, gt)
     for out in outs:
         assert torch.equal(out["I_hat"], image)
+
+
+def test_masks_at_28_px_follow_an_outline_that_14_px_blur():
+    """generator.mask_size 28: the segmenter's own masks pasted into a 56 px box keep a 2 px notch that
+    the 14 px patch mask smears."""
+    from opa.model import select_entities
+    from opa.segmenter import Detections
+
+    fine = torch.ones(1, 28, 28)
+    fine[:, :, 12:14] = 0.0  # a notch 2 mask pixels wide: 4 px in a 56 px box
+    truth = torch.nn.functional.interpolate(fine[None], size=(56, 56), mode="nearest")[0, 0]
+    det = Detections(boxes=torch.tensor([[4.0, 4.0, 60.0, 60.0]]), scores=torch.ones(1), masks=fine,
+                     features=torch.zeros(1, 8, 14, 14))
+    errors = {}
+    for size in (14, 28):
+        g = Generator(GeneratorConfig(feature_channels=8, appearance="warp", mask_size=size))
+        ent = select_entities([det], 1, 64, 14, shape=size)
+        assert ent.drawn.shape[-1] == size and ent.masks.shape[-1] == 14  # D reads 14 px either way
+        out = g(torch.rand(1, 3, 64, 64), ent.boxes, ent.drawn, ent.boxes, ent.feats, ent.masks, ent.valid)
+        errors[size] = (out["M_seg"][0, 0, 0, 4:60, 4:60] - truth).abs().mean().item()
+    assert errors[28] < 0.6 * errors[14]

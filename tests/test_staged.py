@@ -40,22 +40,26 @@ def segmenter_run(tiny_labels, tmp_path_factory) -> Iterator[Path]:
     shutil.rmtree(out, ignore_errors=True)
 
 
-def _model(seg: Path, oracle: bool = False) -> OPA:
+def _model(seg: Path, oracle: bool = False, *overrides: str) -> OPA:
     from opa.training.train import load_segmenter_weights
 
     torch.manual_seed(0)
-    model = OPA(_cfg().model, oracle=oracle)
+    model = OPA(_cfg(*overrides).model, oracle=oracle)
     load_segmenter_weights(model, seg)
     return model.eval()
 
 
-@pytest.mark.parametrize("oracle", [False, True])
-def test_cached_rollout_equals_the_live_segmenter(tiny_labels, segmenter_run, tmp_path, oracle):
-    """Stage 1 trains on exactly what the segmenter would give: same frames, same predictions."""
-    model = _model(segmenter_run, oracle)
+@pytest.mark.parametrize("oracle,mask_size", [(False, 14), (True, 14), (False, 28), (True, 28)])
+def test_cached_rollout_equals_the_live_segmenter(tiny_labels, segmenter_run, tmp_path, oracle, mask_size):
+    """Stage 1 trains on exactly what the segmenter would give: same frames, same predictions (with G's
+    masks at 28 px too: the cache keeps them at that resolution, D still reads 14)."""
+    model = _model(segmenter_run, oracle, f"model.generator.mask_size={mask_size}",
+                   "model.generator.appearance=warp", "model.copy_from=input")
     clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
     folder = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=1, batch_size=3), log=QUIET)
+    assert read_json(folder / "index.json")["masks"] == mask_size
     cached = next(iter(DataLoader(CachedClips(folder, "train", clips), batch_size=2)))
+    assert cached["masks"].shape[-1] == mask_size
     live = collate_clips([ClipDataset(tiny_labels, "train", clips)[i] for i in range(2)])
     assert torch.equal(cached["frames"], live["frames"])
     with torch.no_grad():
@@ -326,3 +330,24 @@ def test_two_context_frames_train_and_evaluate(tiny_labels, segmenter_run, tmp_p
         blind = model.rollout(frames[:, 1], 2, gt_since(gt, 1))
     assert seen[0]["boxes_in"].equal(blind[0]["boxes_in"])
     assert not torch.allclose(seen[1]["boxes"], blind[1]["boxes"])
+
+
+def test_fit_motion_is_fitted_at_validation_saved_said_and_reported(tiny_labels, segmenter_run, tmp_path):
+    from opa.evaluation.prediction import EvalConfig
+    from opa.evaluation.run import evaluate_run
+
+    cfg = _cfg("model.fit_motion=true", "model.copy_from=input", "staged.epoch_steps=2", "max_steps=3",
+               "log_images=0")
+    messages: list[str] = []
+    train(tiny_labels, tmp_path / "run", cfg, segmenter=segmenter_run, log=messages.append)
+    said = [m for m in messages if m.startswith("model.fit_motion: each step's motion scaled by")]
+    assert said  # the first validation's scales are said, and each change after
+    model = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.ckpt")
+    scales = model.motion_scales(2)
+    assert len(scales) == 2 and set(scales) <= set(cfg.model.motion_grid)
+    assert said[-1].split("scaled by ")[1].startswith(", ".join(f"{x:g}" for x in scales))
+    clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
+    run = evaluate_run(tiny_labels, tmp_path / "run", ["copy-last"], tmp_path / "eval",
+                       EvalConfig(clips=clips, split="train", samples=0, lpips=False), log=QUIET)
+    assert run["report"]["models"]["opa"]["motion_scales"] == scales
+    assert "model.fit_motion" in (tmp_path / "eval" / "metrics.md").read_text()

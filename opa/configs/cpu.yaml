@@ -39,6 +39,12 @@ model:
   min_score: 0.9
   entities: 6
   association: nearest
+  # L_con's box targets are tracked from each entity's input box, not found around D's predicted box: with the
+  # authors' association a D that pushes a block onto its neighbour is taught the neighbour's motion. On the
+  # quickstart's data and segmenter, 7 min, two seeds (docs/results.md, 2026-12-18): OPA's MSE / copy-last
+  # 0.971 -> 0.921 own test and 0.909 -> 0.868 unseen look, step 1 1.130 / 1.033 -> 0.867 / 0.910 and
+  # 1.108 / 1.039 -> 0.943 / 0.856: below copy-last at every step on both sets with both seeds.
+  targets: tracked
   # con_box 100 (8 x the authors' 12.5 in our units, configs/paper.yaml): at 1.0 D learned no motion at all
   # (zeroing its box output changed nothing); at 100, 15 min on hard200 take MSE / copy-last 0.952 -> 0.904
   # on hard200's test split and 0.931 -> 0.854 on the unseen look (docs/results.md).

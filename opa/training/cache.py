@@ -14,7 +14,7 @@ Layout of ``RUN/cache/<key>/``::
     boxes.npy     (F, D, 4) float32     x_seg, xyxy pixels
     scores.npy    (F, D) float32        detection scores (ground truth: 1 where visible)
     count.npy     (F,) int16            objects in use per frame
-    masks.npy     (F, D, P, P) float16  m_seg at the patch resolution
+    masks.npy     (F, D, R, R) float16  m_seg at R = max(patch, generator.mask_size)
     feats.npy     (F, D, C, P, P) float16  f_seg (RoIAlign features)
 
 ``key`` hashes the segmenter's weights and settings, the dataset's manifest
@@ -68,6 +68,8 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
                 "oracle": model.oracle, "every": cfg.every, "splits": list(cfg.splits)}
     if cfg.bf16:  # keys of caches made before the option existed stay valid
         settings["bf16"] = True
+    if model.mask_resolution != model.cfg.dynamics.patch_size:  # likewise: masks kept finer than the patch
+        settings["masks"] = model.mask_resolution
     if clips is not None:
         settings["clips"] = {split: [config_lib.to_dict(c) for c in cs] for split, cs in sorted(clips.items())}
     h.update(json.dumps(settings, sort_keys=True).encode())
@@ -96,9 +98,10 @@ def cache_order(videos: list[store.VideoRecord], splits: tuple[str, ...]) -> lis
 
 
 @torch.no_grad()
-def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | None, slots: int, patch: int,
+def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | None, slots: int, res: int,
              bf16: bool = False) -> list[tuple[np.ndarray, ...]]:
-    """Per frame: boxes, scores, masks, feats (numpy) of its detections or, for the oracle, its ground truth."""
+    """Per frame: boxes, scores, masks (at ``res``), feats (numpy) of its detections or, for the oracle, its
+    ground truth."""
     out = []
     if gt is None:
         with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=bf16):
@@ -106,7 +109,7 @@ def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | Non
         for d in dets:
             n = min(len(d), slots)
             out.append((d.boxes[:n].float().numpy(), d.scores[:n].float().numpy(),
-                        patch_mask(d.masks[:n].float(), patch).numpy(), d.features[:n].float().numpy()))
+                        patch_mask(d.masks[:n].float(), res).numpy(), d.features[:n].float().numpy()))
         return out
     # The oracle's entities are the ground-truth objects, one fixed slot each (encode_gt on every object).
     t, o = gt["visible"].shape
@@ -114,8 +117,9 @@ def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | Non
     batch["valid"] = torch.ones(t, o, dtype=torch.bool)
     ent, _ = model.encode_gt(images, batch, 0, torch.arange(o).expand(t, o))
     boxes = cxcywh_to_xyxy(ent.boxes, model.image_size)
+    masks = ent.masks if res == model.cfg.dynamics.patch_size else ent.drawn
     for i in range(t):
-        out.append((boxes[i].numpy(), ent.valid[i].float().numpy(), ent.masks[i].numpy(), ent.feats[i].numpy()))
+        out.append((boxes[i].numpy(), ent.valid[i].float().numpy(), masks[i].numpy(), ent.feats[i].numpy()))
     return out
 
 
@@ -155,14 +159,15 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
         raise ValueError(f"{root}: no video of splits {', '.join(cfg.splits)} is long enough for the clips the "
                          f"cached stages read ({spans})")
     videos = [rec for rec, _ in listed]
-    size, patch = model.image_size, model.cfg.dynamics.patch_size
+    size, patch, res = model.image_size, model.cfg.dynamics.patch_size, model.mask_resolution
     channels = model.cfg.dynamics.feature_channels
     oracle = model.oracle
     if oracle and not all(rec.has_gt for rec in videos):
         raise ValueError(f"{root}: opa-oracle needs ground truth, and some videos have none")
     slots = max(rec.num_objects for rec in videos) if oracle else model.cfg.segmenter.detections_per_image
     index: dict[str, Any] = {"key": key, "data": str(root.resolve()), "oracle": oracle, "every": cfg.every,
-                             "size": size, "patch": patch, "slots": slots, "videos": [], "complete": False}
+                             "size": size, "patch": patch, "masks": res, "slots": slots, "videos": [],
+                             "complete": False}
     row = 0
     for rec, frames in listed:
         index["videos"].append({"name": rec.name, "split": rec.split, "row": row, "frames": frames,
@@ -170,7 +175,7 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
         row += len(frames)
     shapes = {"frames": ((row, size, size, 3), np.uint8), "boxes": ((row, slots, 4), np.float32),
               "scores": ((row, slots), np.float32), "count": ((row,), np.int16),
-              "masks": ((row, slots, patch, patch), np.float16),
+              "masks": ((row, slots, res, res), np.float16),
               "feats": ((row, slots, channels, patch, patch), np.float16)}
     progress_path = folder / "progress.json"
     done = read_json(progress_path)["videos_done"] if progress_path.is_file() else 0
@@ -192,7 +197,7 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
                 arrays["frames"][r0:r0 + len(frames)] = frames
                 for c0 in range(0, len(frames), cfg.batch_size):
                     sub = None if gt is None else {k: v[c0:c0 + cfg.batch_size] for k, v in gt.items() if k != "ids"}
-                    found = _objects(model, images[c0:c0 + cfg.batch_size], sub, slots, patch, cfg.bf16)
+                    found = _objects(model, images[c0:c0 + cfg.batch_size], sub, slots, res, cfg.bf16)
                     for i, (boxes, scores, masks, feats) in enumerate(found):
                         r, n = r0 + c0 + i, len(boxes)
                         arrays["count"][r] = n
@@ -283,7 +288,7 @@ def find_objects(model: OPA, clips: torch.Tensor) -> FrameObjects:
     was_training = model.training
     model.eval()
     try:
-        found = _objects(model, clips.flatten(0, 1), None, slots, model.cfg.dynamics.patch_size)
+        found = _objects(model, clips.flatten(0, 1), None, slots, model.mask_resolution)
     finally:
         model.train(was_training)
 

@@ -280,7 +280,7 @@ class OPA(nn.Module):
         each of motion_grid so), else the fitted ones with model.fit_motion, else None (D's motion)."""
         if motion_scale is not None:
             return [motion_scale] * steps
-        return self.motion_scale[:steps].tolist() if self.cfg.fit_motion else None
+        return self.motion_scales(steps) or None
 
     @property
     def image_size(self) -> int:

@@ -235,7 +235,7 @@ class OPAModule(L.LightningModule):
                                      for g in tried])
                 self._val.setdefault("grid", []).append(torch.stack([mse_per_step(p, truth) for p in preds]))
                 # The frames of the scales in use now (the grid's nearest), for the pictures.
-                now = torch.tensor(self.model.motion_scale[:steps].tolist())
+                now = self.model.motion_scale[:steps].cpu()
                 pick = (now[None] - torch.tensor(tried)[:, None]).abs().argmin(0)
                 pred = torch.stack([preds[int(g), :, k] for k, g in enumerate(pick)], 1)
             else:

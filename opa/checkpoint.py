@@ -112,6 +112,12 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Any:
     return _load(Path(path), map_location)[0]
 
 
+def load_run(path: str | Path, map_location: str = "cpu") -> tuple[Any, TrainConfig]:
+    """:func:`load_checkpoint`'s model and the training config it was saved with (its clips' context, ...)."""
+    model, cfg, _ = _load(Path(path), map_location)
+    return model, cfg
+
+
 def _load(path: Path, map_location: str = "cpu") -> tuple[Any, TrainConfig, dict[str, Any]]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")

@@ -122,11 +122,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from opa.predict import Predictor, read_input, write_prediction
+    from opa.predict import IMAGE_SUFFIXES, Predictor, read_history, read_input, write_prediction
 
     image, future = read_input(args.input, args.frame, args.steps if args.truth else 0, args.stride)
     predictor = Predictor.from_checkpoint(args.checkpoint, args.fit)
-    pred = predictor.predict(image, args.steps, log=lambda m: print(m, file=sys.stderr))
+    one_image = Path(args.input).suffix.lower() in IMAGE_SUFFIXES
+    history = None if one_image else read_history(args.input, args.frame, predictor.context - 1, args.stride)
+    pred = predictor.predict(image, args.steps, log=lambda m: print(m, file=sys.stderr), history=history)
     written = write_prediction(args.out, pred, future or None)
     n = sum(len(o) for o in pred.objects)
     print(f"{args.out}: {len(pred.frames)} predicted frame(s), {n} object record(s); {len(written)} files")
@@ -252,7 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", type=Path, metavar="CKPT", help="checkpoint file, run folder, or file of opa export")
     p.add_argument("input", type=Path, metavar="INPUT", help="image, video file, or a dataset video folder")
     p.add_argument("--steps", type=int, default=3, help="frames to predict (default 3)")
-    p.add_argument("--frame", type=int, default=0, help="for a video: the input frame (default 0)")
+    p.add_argument("--frame", type=int, default=0, help="for a video: the input frame (default 0); a model trained "
+                                                            "with context frames also reads the ones before it")
     p.add_argument("--stride", type=int, default=1, help="for a video: frames between predicted steps (default 1)")
     p.add_argument("--truth", action=argparse.BooleanOptionalAction, default=True,
                    help="for a video: show the real future beside the prediction in the GIF")

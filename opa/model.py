@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from opa import camera
 from opa.association import associate
 from opa.config import option
 from opa.data.clips import largest_visible
@@ -86,6 +87,13 @@ class ModelConfig:
         "every validation and in every evaluation. Needs copy_from: input")
     motion_grid: tuple[float, ...] = option(
         (0.0, 0.25, 0.5, 0.75, 1.0), "fit_motion: the scales tried (0: every box held where it was found)")
+    camera: Literal["still", "affine", "homography"] = option(
+        "still", "the camera's own motion (opa.camera), with clips.context >= 2: the background's global motion "
+        "between the last two context frames, fitted by RANSAC (OpenCV) to the DIS flow of the pixels no entity's "
+        "box covers, is extrapolated over the horizon (H^k at step k); the frame G copies from and the entities' "
+        "boxes in it move by H^k, D works in the input frame's coordinates (its observed velocity and L_con's "
+        "targets with the camera's motion taken out) and its boxes are moved by H^k into the image. still: none "
+        "(the paper); affine: rotation, scale, shift; homography: a full 3 x 3. Needs copy_from: input")
     copy_from: Literal["previous", "input"] = option(
         "previous", "the frame G copies background and object pixels from at each step: previous = the previous "
         "predicted frame (Eq. 7 read literally, the paper); input = the last real frame, with the objects' boxes "
@@ -95,6 +103,9 @@ class ModelConfig:
         if self.fit_motion and self.copy_from != "input":
             raise ValueError("fit_motion scales each step's motion from the input frame's boxes, so it needs "
                              "copy_from: input (set model.copy_from=input or model.fit_motion=false)")
+        if self.camera != "still" and self.copy_from != "input":
+            raise ValueError("camera moves the input frame by the camera's motion at each step, so it needs "
+                             "copy_from: input (set model.copy_from=input or model.camera=still)")
         if self.fit_motion and not self.motion_grid:
             raise ValueError("fit_motion needs at least one scale in motion_grid")
 
@@ -338,23 +349,30 @@ class OPA(nn.Module):
                        shapes=shapes)
         return ent, order
 
-    def step(self, image: torch.Tensor, state: Entities, source: Entities | None = None, scale: float = 1.0
-             ) -> tuple[Entities, dict[str, Any]]:
+    def step(self, image: torch.Tensor, state: Entities, source: Entities | None = None, scale: float = 1.0,
+             cam: torch.Tensor | None = None) -> tuple[Entities, dict[str, Any]]:
         """One predicted step: D on the entities (Eq. 1), then G (Eq. 3) from the image I^t.
 
         ``source`` are the entities as they lie in ``image`` (where G takes background and
         object pixels from); by default ``state`` itself, the paper's I^t and x_seg^t.
         ``scale`` (model.fit_motion) scales the boxes' change from ``source``'s for what G draws
-        and the step reports; the returned state is D's own.
+        and the step reports; the returned state is D's own. ``cam`` (B, 3, 3; model.camera): the
+        camera's motion since ``image``, which moves the image, the source boxes and D's boxes
+        (D's own state stays in ``image``'s coordinates).
         """
         source = state if source is None else source
         nxt = self.advance(state)
         boxes, feats, masks = nxt.boxes, nxt.feats, nxt.masks
+        src_boxes = source.boxes
         if scale != 1.0:
             boxes = source.boxes + scale * (boxes - source.boxes)
+        if cam is not None:
+            image = camera.warp_image(image, cam)
+            src_boxes = camera.warp_boxes(src_boxes, cam, self.image_size)
+            boxes = camera.warp_boxes(boxes, cam, self.image_size)
         if not self.cfg.loss.pred_trains_dynamics:
             boxes, feats, masks = boxes.detach(), feats.detach(), masks.detach()
-        out = self.generator(image, source.boxes, source.drawn, boxes, feats, masks, state.valid)
+        out = self.generator(image, src_boxes, source.drawn, boxes, feats, masks, state.valid)
         out.update({"boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
                     "feats": feats, "valid": state.valid, "scores": state.scores})
         return nxt, out
@@ -387,18 +405,64 @@ class OPA(nn.Module):
             if gt is None or "masks" not in gt:
                 raise ValueError("opa-oracle needs the input frame's ground-truth boxes and masks")
             state, order = self.encode_gt(image, gt, c0)
-            if c0:
-                state = self.observe_velocity(state, self.encode_gt(history[:, -1], gt, c0 - 1, order)[0], order)
+            earlier = self.encode_gt(history[:, -1], gt, c0 - 1, order)[0] if c0 else None
         else:
-            state, _ = self.encode(image)
-            if c0:
-                state = self.observe_velocity(state, self._earlier_entities(history[:, -1]))
-        outs = self._roll(image, state, steps, scales=self._scales(steps, motion_scale))
+            (state, _), order = self.encode(image), None
+            earlier = self._earlier_entities(history[:, -1]) if c0 else None
+        hom = None
+        if earlier is not None:
+            state, hom = self._start(state, earlier, history[:, -1], image, order)
+        outs = self._roll(image, state, steps, scales=self._scales(steps, motion_scale), cams=self._cams(hom, steps))
         copied = set(self.fallback_steps()) if fallback else set()
         for k, out in enumerate(outs, 1):
             if k in copied:
                 out["I_hat"], out["fallback"] = image.clone(), True
         return outs
+
+    def _start(self, state: Entities, earlier: Entities, before: torch.Tensor, image: torch.Tensor,
+               order: torch.Tensor | None = None) -> tuple[Entities, torch.Tensor | None]:
+        """The input frame's entities with their observed velocity (:meth:`observe_velocity`) from the
+        context frame ``before`` (entities ``earlier``), and with model.camera the camera's motion H from
+        ``before`` to ``image`` (None when still), taken out of that velocity first."""
+        hom = None
+        if self.cfg.camera != "still":
+            hom = self.camera_motion(before, image, [state, earlier])
+            earlier = replace(earlier, boxes=camera.warp_boxes(earlier.boxes, hom, self.image_size))
+        return self.observe_velocity(state, earlier, order), hom
+
+    def camera_motion(self, before: torch.Tensor, image: torch.Tensor, entities: Sequence[Entities]) -> torch.Tensor:
+        """H (B, 3, 3, float32) from ``before`` to ``image`` (B, 3, S, S): the background's motion (model.camera)
+        from the flow of the pixels outside every valid box of ``entities`` (2 px margin)."""
+        s = self.image_size
+        ys = torch.arange(s, dtype=torch.float32)[None, None, :, None]
+        xs = torch.arange(s, dtype=torch.float32)[None, None, None, :]
+        covered = torch.zeros(image.shape[0], s, s, dtype=torch.bool)
+        for ent in entities:
+            xyxy = cxcywh_to_xyxy(ent.boxes.detach().float().cpu(), s)[..., None, None]  # B, N, 4, 1, 1
+            inside = ((xs >= xyxy[:, :, 0] - 2) & (xs <= xyxy[:, :, 2] + 2) & (ys >= xyxy[:, :, 1] - 2)
+                      & (ys <= xyxy[:, :, 3] + 2) & ent.valid.cpu()[..., None, None])
+            covered |= inside.any(1)
+        return camera.fit_frames(before, image, ~covered, self.cfg.camera).to(image.device)
+
+    @staticmethod
+    def _cams(hom: torch.Tensor | None, steps: int) -> list[torch.Tensor] | None:
+        return None if hom is None else camera.extrapolate(hom, steps)
+
+    def _in_camera(self, targets_at: Callable[[int, Entities], dict[str, torch.Tensor]],
+                   cams: list[torch.Tensor] | None) -> Callable[[int, Entities], dict[str, torch.Tensor]]:
+        """``targets_at`` (found in the images) for entities in the input frame's coordinates (model.camera):
+        the entities moved by H^k to find frame k's targets, whose boxes are moved back by H^-k; their image
+        boxes stay as ``image_boxes`` (L_pred's u is pasted there)."""
+        if cams is None:
+            return targets_at
+
+        def moved(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+            h = cams[k - 1]
+            tgt = dict(targets_at(k, replace(pred, boxes=camera.warp_boxes(pred.boxes, h, self.image_size))))
+            tgt["image_boxes"] = tgt["boxes"]
+            tgt["boxes"] = camera.warp_boxes(tgt["boxes"], torch.linalg.inv(h), self.image_size)
+            return tgt
+        return moved
 
     def observe_velocity(self, state: Entities, earlier: Entities, order: torch.Tensor | None = None) -> Entities:
         """``state`` with each entity's centre motion since the context frame before: x^t - x^{t-1}.
@@ -422,19 +486,22 @@ class OPA(nn.Module):
 
     def _roll(self, image: torch.Tensor, state: Entities, steps: int,
               on_step: Callable[[int, Entities, dict[str, Any]], None] | None = None,
-              scales: Sequence[float] | None = None) -> list[dict[str, Any]]:
+              scales: Sequence[float] | None = None, cams: Sequence[torch.Tensor] | None = None
+              ) -> list[dict[str, Any]]:
         """``steps`` predicted frames from the entities ``state`` of the real frame ``image``.
 
         ``copy_from`` says what G copies from at each step: the previous prediction and the
         entities there (the paper), or the real frame and the entities as found in it.
         ``on_step(k, state, out)`` sees every step (the losses use it). ``scales[k-1]`` scales
-        step k's motion from the input frame's boxes (model.fit_motion; copy_from input only).
+        step k's motion from the input frame's boxes (model.fit_motion; copy_from input only);
+        ``cams[k-1]`` is the camera's motion H^k from ``image`` to step k (model.camera).
         """
         real, first = image, state
         outs = []
         for k in range(1, steps + 1):
             if self.cfg.copy_from == "input":
-                state, out = self.step(real, state, source=first, scale=1.0 if scales is None else scales[k - 1])
+                state, out = self.step(real, state, source=first, scale=1.0 if scales is None else scales[k - 1],
+                                       cam=None if cams is None else cams[k - 1])
             else:
                 state, out = self.step(image, state)
             if on_step is not None:
@@ -497,28 +564,34 @@ class OPA(nn.Module):
             if gt is None or "masks" not in gt:
                 raise ValueError("opa-oracle trains on ground-truth boxes and masks; the clips have none")
             state, order = self.encode_gt(frames[:, c0], gt, c0)
+            hom = None
             if c0:
                 with torch.no_grad():
-                    state = self.observe_velocity(state, self.encode_gt(frames[:, c0 - 1], gt, c0 - 1, order)[0],
-                                                  order)
+                    state, hom = self._start(state, self.encode_gt(frames[:, c0 - 1], gt, c0 - 1, order)[0],
+                                             frames[:, c0 - 1], frames[:, c0], order)
             seg = self.segmenter.losses(frames[:, c0], targets[c0]) if use_seg else {}
+            cams = self._cams(hom, k_steps)
 
-            def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+            def oracle_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
                 return self._oracle_targets(frames[:, c0 + k], gt, c0 + k, order)
+            targets_at = self._in_camera(oracle_at, cams)
         else:
             state, seg = self.encode(frames[:, c0], targets[c0] if use_seg else None)
+            hom = None
             if c0:
-                state = self.observe_velocity(state, self._earlier_entities(frames[:, c0 - 1]))
+                state, hom = self._start(state, self._earlier_entities(frames[:, c0 - 1]), frames[:, c0 - 1],
+                                         frames[:, c0])
+            cams = self._cams(hom, k_steps)
             # The real future frames' detections only pick targets: one batched pass, no gradient.
             future = self.segmenter.detect_targets(frames[:, context:].flatten(0, 1)) if k_steps else []
 
             def found_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
                 return self._future_targets([future[i * k_steps + (k - 1)] for i in range(b)], pred)
-            targets_at = self._tracked(found_at, state)
+            targets_at = self._tracked(self._in_camera(found_at, cams), state)
         seg_terms = [seg] if seg else []
         if use_seg and lc.seg_frames == "all":
             seg_terms += [self.segmenter.losses(frames[:, c0 + k], targets[c0 + k]) for k in range(1, k_steps + 1)]
-        terms, outs = self.prediction_losses(frames[:, c0:], state, targets_at)
+        terms, outs = self.prediction_losses(frames[:, c0:], state, targets_at, cams)
         terms["L_seg"] = torch.stack([s["L_seg"] for s in seg_terms]).mean() if seg_terms else frames.new_zeros(())
         for name in ("L_cls", "L_box", "L_mask", "L_obj", "L_reg"):
             if seg_terms:
@@ -535,9 +608,10 @@ class OPA(nn.Module):
         (associated by box centroids, or, for the oracle, the same ground-truth object).
         No Mask R-CNN pass, so only D and G learn.
         """
-        state, order = self._cached_entities(objects, context)
+        state, order, hom = self._cached_entities(objects, context, frames)
+        cams = self._cams(hom, frames.shape[1] - context)
         return self.prediction_losses(frames[:, context - 1:], state,
-                                      self._cached_targets(objects.since(context - 1), order, state))
+                                      self._cached_targets(objects.since(context - 1), order, state, cams), cams)
 
     def _tracked(self, found_at: Callable[[int, Entities], dict[str, torch.Tensor]], start: Entities
                  ) -> Callable[[int, Entities], dict[str, torch.Tensor]]:
@@ -556,35 +630,39 @@ class OPA(nn.Module):
             return tgt
         return targets_at
 
-    def _cached_targets(self, objects: FrameObjects, order: torch.Tensor | None, start: Entities
-                        ) -> Callable[[int, Entities], dict[str, torch.Tensor]]:
+    def _cached_targets(self, objects: FrameObjects, order: torch.Tensor | None, start: Entities,
+                        cams: list[torch.Tensor] | None = None) -> Callable[[int, Entities], dict[str, torch.Tensor]]:
         """``targets_at(k, predicted)`` of :meth:`prediction_losses` from cached frame k's objects: the
         detections associated with the entities (:meth:`_tracked`), or the oracle's same ground-truth
-        objects; ``start`` are the entities of the input frame."""
+        objects; ``start`` are the entities of the input frame, ``cams`` the camera's motion (model.camera)."""
         if self.oracle:
             assert order is not None
 
-            def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+            def oracle_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
                 ent = _slots(objects, k, order, self.image_size, self.cfg.dynamics.patch_size, self._shape)
                 return {"boxes": ent.boxes, "feats": ent.feats, "masks": ent.masks, "matched": ent.valid}
-        else:
-            def found_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
-                return self._future_targets(objects.detections(k), pred)
-            targets_at = self._tracked(found_at, start)
-        return targets_at
+            return self._in_camera(oracle_at, cams)
 
-    def dynamics_losses(self, objects: FrameObjects, context: int = 1) -> dict[str, torch.Tensor]:
+        def found_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
+            return self._future_targets(objects.detections(k), pred)
+        return self._tracked(self._in_camera(found_at, cams), start)
+
+    def dynamics_losses(self, objects: FrameObjects, context: int = 1, frames: torch.Tensor | None = None
+                        ) -> dict[str, torch.Tensor]:
         """c1 L_con (Eq. 2) alone, over D's rollout along the cached clip: the dynamics stage.
 
         D rolls the entities of cached frame 0 forward through every later clip frame, each
         step's prediction feeding the next, against that frame's associated detections (or the
         oracle's ground truth); G renders nothing, so a step costs D alone. ``L_con_box_static``
-        is the box term of holding every box where it was found: what D has to beat.
+        is the box term of holding every box where it was found: what D has to beat. With
+        model.camera the clip's ``frames`` give the camera's motion (the dynamics stage's batches,
+        which hold none, cannot: it refuses).
         """
         lc = self.cfg.loss
-        state, order = self._cached_entities(objects, context)
+        state, order, hom = self._cached_entities(objects, context, frames)
         first = state
-        targets_at = self._cached_targets(objects.since(context - 1), order, state)
+        cams = self._cams(hom, objects.boxes.shape[1] - context)
+        targets_at = self._cached_targets(objects.since(context - 1), order, state, cams)
         box, patch, static = [], [], []
         for k in range(1, objects.boxes.shape[1] - context + 1):
             state = self.advance(state)
@@ -601,29 +679,45 @@ class OPA(nn.Module):
         return terms
 
     def cached_rollout(self, image: torch.Tensor, objects: FrameObjects, steps: int, context: int = 1,
-                       motion_scale: float | None = None) -> list[dict[str, Any]]:
-        """:meth:`rollout` with the input frame's (clip frame ``context`` - 1) objects read from a stage-1 cache."""
-        return self._roll(image, self._cached_entities(objects, context)[0], steps,
-                          scales=self._scales(steps, motion_scale))
+                       motion_scale: float | None = None, history: torch.Tensor | None = None
+                       ) -> list[dict[str, Any]]:
+        """:meth:`rollout` with the input frame's (clip frame ``context`` - 1) objects read from a stage-1 cache;
+        ``history`` (the context frames before it) only for model.camera."""
+        frames = None if history is None else torch.cat([history, image[:, None]], 1)
+        state, _, hom = self._cached_entities(objects, context, frames)
+        return self._roll(image, state, steps, scales=self._scales(steps, motion_scale), cams=self._cams(hom, steps))
 
-    def _cached_entities(self, objects: FrameObjects, context: int = 1) -> tuple[Entities, torch.Tensor | None]:
+    def _cached_entities(self, objects: FrameObjects, context: int = 1, frames: torch.Tensor | None = None
+                         ) -> tuple[Entities, torch.Tensor | None, torch.Tensor | None]:
         """Entities of cached frame ``context`` - 1 as :meth:`encode` (top N by score) or :meth:`encode_gt`
         (largest N visible objects, whose slots it also returns) would make them, with the motion observed
-        from the frame before when there is one."""
+        from the frame before when there is one; and with model.camera and the clip's ``frames`` the
+        camera's motion between those two frames (else None)."""
         t = context - 1
+        order = None
         if not self.oracle:
             state = self._entities_of(objects.detections(t))
-            return (self.observe_velocity(state, self._entities_of(objects.detections(t - 1))) if t else state), None
-        valid = torch.arange(objects.boxes.shape[2], device=objects.boxes.device)[None] < objects.count[:, :1]
-        order = largest_visible({"boxes": objects.boxes, "visible": objects.scores > 0, "valid": valid},
-                                t, self.cfg.entities)
-        p, r = self.cfg.dynamics.patch_size, self._shape
-        state = _slots(objects, t, order, self.image_size, p, r)
-        return (self.observe_velocity(state, _slots(objects, t - 1, order, self.image_size, p, r), order) if t
-                else state), order
+            earlier = self._entities_of(objects.detections(t - 1)) if t else None
+        else:
+            valid = torch.arange(objects.boxes.shape[2], device=objects.boxes.device)[None] < objects.count[:, :1]
+            order = largest_visible({"boxes": objects.boxes, "visible": objects.scores > 0, "valid": valid},
+                                    t, self.cfg.entities)
+            p, r = self.cfg.dynamics.patch_size, self._shape
+            state = _slots(objects, t, order, self.image_size, p, r)
+            earlier = _slots(objects, t - 1, order, self.image_size, p, r) if t else None
+        if earlier is None:
+            return state, order, None
+        if self.cfg.camera != "still" and frames is None:
+            raise ValueError("model.camera needs the context frames to see the camera's motion; the dynamics "
+                             "stage reads none (set staged.dynamics_share=0 or model.camera=still)")
+        if frames is None:
+            return self.observe_velocity(state, earlier, order), order, None
+        state, hom = self._start(state, earlier, frames[:, t - 1], frames[:, t], order)
+        return state, order, hom
 
     def prediction_losses(self, frames: torch.Tensor, state: Entities,
-                          targets_at: Callable[[int, Entities], dict[str, torch.Tensor]]
+                          targets_at: Callable[[int, Entities], dict[str, torch.Tensor]],
+                          cams: list[torch.Tensor] | None = None
                           ) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
         """L_pred (Eq. 10) and c1 L_con (Eq. 2) of a rollout from the entities ``state`` of frame 0.
 
@@ -641,7 +735,8 @@ class OPA(nn.Module):
             tgt = targets_at(k, pred)
             # u: the associated objects' binary masks in the image (Eq. 10).
             m = tgt["matched"].float()[:, :, None, None, None]
-            pasted = paste(tgt["masks"].flatten(0, 1)[:, None], tgt["boxes"].flatten(0, 1), real.shape[-2:])
+            pasted = paste(tgt["masks"].flatten(0, 1)[:, None], tgt.get("image_boxes", tgt["boxes"]).flatten(0, 1),
+                           real.shape[-2:])
             u = ((pasted.view(*tgt["masks"].shape[:2], 1, *real.shape[-2:]) * m).sum(1) > 0.5).float()
             fg = ((u * (out["I_hat"] - real)) ** 2).sum() / (u.sum() * real.shape[1]).clamp(min=1.0)
             parts["L_fg"].append(fg)
@@ -652,7 +747,7 @@ class OPA(nn.Module):
             parts["L_con"].append(lc.con_box * parts["L_con_box"][-1] + lc.con_patch * parts["L_con_patch"][-1])
             out["target"] = tgt
 
-        outs = self._roll(frames[:, 0], state, frames.shape[1] - 1, on_step)
+        outs = self._roll(frames[:, 0], state, frames.shape[1] - 1, on_step, cams=cams)
         zero = frames.new_zeros(())
         terms = {k: torch.stack(v).mean() if v else zero for k, v in parts.items()}
         terms["L"] = terms["L_pred"] + lc.c1 * terms["L_con"]

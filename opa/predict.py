@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from opa import config as config_lib
-from opa.checkpoint import checkpoint_of, load_checkpoint, run_dir_of
+from opa.checkpoint import checkpoint_of, load_run, run_dir_of
 from opa.data.fit import check_mode, describe, fit_image
 from opa.data.store import encode_mask
 from opa.io import atomic_write_json, read_json, write_image
@@ -45,20 +45,23 @@ class Prediction:
 class Predictor:
     """A trained model (``opa train``, or a file of ``opa export``) that predicts from single RGB images."""
 
-    def __init__(self, model: Any, image_size: int, fit: str = "crop"):
+    def __init__(self, model: Any, image_size: int, fit: str = "crop", context: int = 1):
         if getattr(model, "needs_gt", False):
             raise ValueError(f"{model.method} needs ground-truth boxes of the input; it cannot predict from an image")
         check_mode(fit)
         self.model = model.eval()
         self.size = image_size
         self.fit = fit
+        # Frames the model was trained to see up to the input (clips.context): the earlier ones give OPA's
+        # entities their observed motion and, with model.camera, the camera's.
+        self.context = context
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, fit: str | None = None) -> "Predictor":
         """``fit`` unset: as the model's training data was imported (its ``import.yaml``), else crop."""
         ckpt = checkpoint_of(path)
-        model = load_checkpoint(ckpt)
-        return cls(model, model.image_size, fit or trained_fit(ckpt) or "crop")
+        model, cfg = load_run(ckpt)
+        return cls(model, model.image_size, fit or trained_fit(ckpt) or "crop", cfg.clips.context)
 
     def prepare(self, image: np.ndarray, log: Callable[[str], None] | None = None) -> np.ndarray:
         """RGB uint8 (H, W, 3) at the model's resolution (fitted by ``self.fit``, with a message)."""
@@ -83,13 +86,28 @@ class Predictor:
         return np.ascontiguousarray(image)
 
     @torch.no_grad()
-    def predict(self, image: np.ndarray, steps: int = 3, log: Callable[[str], None] | None = None) -> Prediction:
-        """``steps`` frames predicted from ``image``, and per step the objects' boxes, scores and masks."""
+    def predict(self, image: np.ndarray, steps: int = 3, log: Callable[[str], None] | None = None,
+                history: list[np.ndarray] | None = None) -> Prediction:
+        """``steps`` frames predicted from ``image``, and per step the objects' boxes, scores and masks.
+
+        ``history``: the frames before ``image``, oldest first, as far apart as the predicted steps; a
+        model trained with context frames (``self.context``) reads the last ``context - 1`` of them."""
         if steps < 1:
             raise ValueError(f"steps must be at least 1, got {steps}")
+
+        def tensor(frame: np.ndarray, say: Callable[[str], None] | None) -> torch.Tensor:
+            return torch.from_numpy(self.prepare(frame, say)).permute(2, 0, 1).float().div(255)[None]
         rgb = self.prepare(image, log)
-        x = torch.from_numpy(rgb).permute(2, 0, 1).float().div(255)[None]
-        outs = self.model.rollout(x, steps)
+        x = tensor(rgb, None)
+        want = self.context - 1
+        past = list(history or [])[-want:] if want else []
+        if want and len(past) < want and log is not None:
+            log(f"the model was trained with {self.context} context frames and is given {len(past) + 1}: "
+                "its objects start at rest (and a moving camera is taken as still)")
+        if len(past) == want and want and getattr(self.model, "takes_history", False):
+            outs = self.model.rollout(x, steps, history=torch.stack([tensor(f, None)[0] for f in past])[None])
+        else:
+            outs = self.model.rollout(x, steps)
         frames = np.stack([to_uint8(o["I_hat"][0]) for o in outs])
         objects: list[list[dict[str, Any]]] = []
         for o in outs:
@@ -106,6 +124,16 @@ class Predictor:
             objects.append(step)
         return Prediction(rgb, frames, objects, self.fit)
 
+
+
+def read_history(path: str | Path, frame: int, count: int, stride: int = 1) -> list[np.ndarray]:
+    """The ``count`` frames of a video (or frame folder) ``path`` before ``frame``, ``stride`` apart, oldest
+    first: what a model trained with ``count + 1`` context frames reads besides its input."""
+    first = frame - count * stride
+    if count and first < 0:
+        raise ValueError(f"{path}: a model trained with {count + 1} context frames needs {count} frame(s) "
+                         f"{stride} apart before --frame {frame}; start at --frame {count * stride} or later")
+    return [read_input(path, first + k * stride)[0] for k in range(count)]
 
 
 def read_input(path: str | Path, frame: int = 0, future: int = 0, stride: int = 1

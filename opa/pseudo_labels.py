@@ -67,6 +67,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from tqdm import tqdm
 
+from opa import camera
 from opa import config as config_lib
 from opa.config import option
 from opa.data import store
@@ -98,6 +99,10 @@ class PseudoLabelConfig:
                                          "down to size: finer flow for small objects; unset: at size")
     gap: int = option(1, "flow from frame t to t+gap: slow motion adds up over gap frames and clears the threshold "
                          "(masks stay frame t's; the last gap frames get none)")
+    camera: Literal["still", "moving", "auto"] = option(
+        "auto", "still: flow is the objects' motion (the paper); moving: the background's global motion (a RANSAC "
+        "homography of the flow, opa.camera) is taken out of the flow before the threshold; auto: taken out of "
+        "a frame pair's flow where it moves an image corner by more than the threshold")
     split: Literal["none", "motion"] = option("motion", "none: the paper's rule, one mask per moving component; "
                                                         "motion: touching movers separated (opa.motion_split)")
     motion_split: SplitConfig = field(default_factory=SplitConfig,
@@ -110,6 +115,8 @@ class PseudoLabelConfig:
             raise ValueError(f"size must be >= 8, got {self.size}")
         if self.threshold <= 0 or self.min_area < 0:
             raise ValueError(f"threshold must be > 0 and min_area >= 0, got {self.threshold}, {self.min_area}")
+        if self.camera not in ("still", "moving", "auto"):
+            raise ValueError(f"camera must be still, moving or auto, got {self.camera!r}")
         if self.split not in ("none", "motion"):
             raise ValueError(f"split must be none or motion, got {self.split!r}")
         if self.gap < 1 or (self.flow_size is not None and self.flow_size < 8):
@@ -212,6 +219,16 @@ def flow_at_model_size(a: np.ndarray, b: np.ndarray, cfg: PseudoLabelConfig, flo
     return cv2.resize(f, (cfg.size, cfg.size), interpolation=cv2.INTER_AREA) * (cfg.size / fs)
 
 
+def object_flow(flow: np.ndarray, cfg: PseudoLabelConfig) -> tuple[np.ndarray, bool]:
+    """``flow`` less the camera's motion as ``cfg.camera`` says, and whether any was taken out."""
+    if cfg.camera == "still":
+        return flow, False
+    hom = camera.fit_motion(flow)
+    if cfg.camera == "auto" and camera.corner_shift(hom, *flow.shape[:2]) <= cfg.threshold_px:
+        return flow, False
+    return camera.residual_flow(flow, hom), True
+
+
 def pairs_of(num_frames: int, cfg: PseudoLabelConfig) -> int:
     """Frames of a video that get pseudo masks: those with a frame ``gap`` later."""
     return max(0, num_frames - cfg.gap)
@@ -227,13 +244,14 @@ def label_video(st: store.Store, rec: store.VideoRecord, cfg: PseudoLabelConfig,
     size = cfg.size
     scale = (rec.width / size, rec.height / size)
     frames: list[dict[str, Any]] = []
-    flow_s = 0.0
+    flow_s, moved = 0.0, 0
     stored = [st.read_frame(rec.name, t) for t in range(rec.num_frames)]
     for t in range(pairs_of(rec.num_frames, cfg)):
         cur = resize_frame(stored[t], size)
         t0 = time.perf_counter()
-        f = flow_at_model_size(stored[t], stored[t + cfg.gap], cfg, flow)
+        f, compensated = object_flow(flow_at_model_size(stored[t], stored[t + cfg.gap], cfg, flow), cfg)
         flow_s += time.perf_counter() - t0
+        moved += compensated
         hulls = frame_hulls(f, cur, cfg)
         anns = []
         for hull in hulls:
@@ -247,7 +265,7 @@ def label_video(st: store.Store, rec: store.VideoRecord, cfg: PseudoLabelConfig,
                                                                         cfg.connectivity)]
         frames.append(entry)
     return {"video": rec.name, "config": _fingerprint(cfg), "width": rec.width, "height": rec.height,
-            "frames": frames, "pairs": len(frames), "flow_seconds": flow_s}
+            "frames": frames, "pairs": len(frames), "flow_seconds": flow_s, "camera_moved": moved}
 
 
 def coco_from_partials(st: store.Store, partials: list[dict[str, Any]]) -> dict[str, Any]:
@@ -310,8 +328,12 @@ def _label_split(st: store.Store, split: str, cfg: PseudoLabelConfig, get_flow: 
         log(f"{split}: {resumed} video(s) already labelled, {labelled} labelled now")
     if redone:
         log(f"{split}: {redone} video(s) relabelled (labelled before with other settings or incompletely)")
+    moved = sum(p.get("camera_moved", 0) for p in partials)
+    if moved:
+        log(f"{split}: the camera's motion taken out of the flow of {moved} of "
+            f"{sum(p['pairs'] for p in partials)} frame pairs (camera: {cfg.camera})")
     return partials, {"videos": len(recs), "labelled": labelled, "resumed": resumed, "pairs": pairs,
-                      "flow_seconds": flow_s}
+                      "flow_seconds": flow_s, "camera_moved": moved}
 
 
 def label_dataset(root: str | Path, cfg: PseudoLabelConfig | None = None, log: Callable[[str], None] = print,
@@ -635,7 +657,7 @@ def _panel(img: np.ndarray, title: str, scale: int) -> np.ndarray:
 
 
 def render_figure(frame_t: np.ndarray, frame_t1: np.ndarray, flow: np.ndarray, masks: list[np.ndarray],
-                  threshold_px: float) -> np.ndarray:
+                  threshold_px: float, flow_title: str = "flow") -> np.ndarray:
     """frame t | frame t+1 | flow magnitude (threshold outlined) | pseudo masks on frame t, as one RGB image."""
     h, w = frame_t.shape[:2]
     scale = max(1, round(224 / max(h, w)))  # small datasets (64 px) are enlarged so the figure is legible
@@ -654,7 +676,7 @@ def render_figure(frame_t: np.ndarray, frame_t1: np.ndarray, flow: np.ndarray, m
         cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(overlay, cs, -1, tuple(int(c) for c in PALETTE[k % len(PALETTE)]), 1)
     panels = [_panel(frame_t, "frame t", scale), _panel(frame_t1, "frame t+1", scale),
-              _panel(colour, f"flow |v| (max {mag.max():.1f} px)", scale),
+              _panel(colour, f"{flow_title} |v| (max {mag.max():.1f} px)", scale),
               _panel(overlay, f"{len(masks)} pseudo mask(s)", scale)]
     gap = np.full((panels[0].shape[0], 4, 3), 255, np.uint8)
     out = panels[0]
@@ -693,8 +715,8 @@ def write_viz(st: store.Store, all_partials: dict[str, list[dict[str, Any]]], cf
     for split, part, fr in _viz_choices(all_partials, n):
         name, t = part["video"], fr["frame"]
         a, b = st.read_frame(name, t), st.read_frame(name, t + cfg.gap)
-        flow = flow_at_model_size(a, b, cfg, get_flow())
+        flow, compensated = object_flow(flow_at_model_size(a, b, cfg, get_flow()), cfg)
         masks = [store.decode_mask(ann["segmentation"]) for ann in fr["annotations"]]
-        fig = render_figure(a, b, flow, masks, cfg.threshold_px)
+        fig = render_figure(a, b, flow, masks, cfg.threshold_px, "flow less the camera's" if compensated else "flow")
         paths.append(atomic_write_bytes(out_dir / f"{split}-{name}-{t:05d}.png", encode_png(fig)))
     return paths

@@ -219,6 +219,14 @@ class TrainConfig(RunConfig):
         if self.method in ("opa", "opa-oracle") and self.clips.context > 1 and not self.model.dynamics.velocity:
             raise ValueError(f"clips.context {self.clips.context} starts D from the motion observed between the "
                              f"context frames, which only a D with model.dynamics.velocity=true reads; set it")
+        # The camera's motion is seen between two context frames, in training and validation alike.
+        if self.method in ("opa", "opa-oracle") and self.model.camera != "still":
+            if min(self.clips.context, self.val_clips.context) < 2:
+                raise ValueError(f"model.camera {self.model.camera} sees the camera's motion between two context "
+                                 f"frames: set clips.context and val_clips.context to 2 or more")
+            if self.schedule == "staged" and self.staged.dynamics_share > 0:
+                raise ValueError("model.camera: the dynamics stage reads no frames, so it cannot see the camera's "
+                                 "motion; set staged.dynamics_share=0")
 
 
 def uses_segmenter(cfg: TrainConfig) -> bool:

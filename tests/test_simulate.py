@@ -399,3 +399,23 @@ def test_rendering_then_loading_the_detector_in_one_process(tmp_path):
             "print('alive')\n")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0 and "alive" in run.stdout, run.stderr[-2000:]
+
+
+def test_a_panning_camera_slides_the_scene_and_its_ground_truth_across_the_image():
+    cfg = SimConfig(**{**TINY, "videos": 1, "frames": 6})
+    pan = SimConfig(**{**TINY, "videos": 1, "frames": 6, "camera_motion": "pan", "camera_speed": 1.0})
+    scene, still_frames, still_truth = sim.simulate_video(cfg, 0)
+    moved_scene, frames, truth = sim.simulate_video(pan, 0)
+    assert moved_scene.objects == scene.objects  # the same stack: only the camera differs
+    assert np.array_equal(frames[0], still_frames[0])
+    sign = np.sign(moved_scene.camera["speed"])
+    bottom = min(range(len(scene.objects)), key=lambda i: scene.objects[i].pos[2])  # rests on the floor
+    shift = truth[5][bottom]["center"][0] - truth[0][bottom]["center"][0]
+    still_shift = still_truth[5][bottom]["center"][0] - still_truth[0][bottom]["center"][0]
+    # Turning left (positive speed) moves the scene right in the image; about 1 px a degree at 64 px here.
+    assert abs(still_shift) < 0.5 and sign * shift > 3
+    box0, box5 = truth[0][bottom]["box"], truth[5][bottom]["box"]
+    assert abs((box5[0] + box5[2]) / 2 - (box0[0] + box0[2]) / 2 - shift) < 2  # the masks follow the projection
+    assert np.abs(frames[5].astype(float) - still_frames[5]).mean() > 5
+    with pytest.raises(ValueError, match="camera_motion"):
+        SimConfig(camera_motion="zoom")

@@ -81,6 +81,12 @@ class SimConfig:
     steps_per_frame: int = option(42, "physics steps between frames")
     fovy: float = option(45.0, "camera vertical field of view in degrees")
     elevation: float = option(15.0, "camera looks down at this many degrees (hard: within 10 of it; unseen: 10-20 more)")
+    camera_motion: Literal["none", "pan", "dolly"] = option(
+        "none", "how the camera moves during a video: none; pan: it turns about the vertical through its position "
+        "(left or right, drawn per video), so the whole background slides across the image; dolly: it moves "
+        "along its view towards or away from the stack, so the background grows or shrinks about the centre")
+    camera_speed: float = option(0.6, "pan: degrees the camera turns per frame (0.6: about 1.3 px a frame at 112 "
+                                      "px); dolly: per cent of its distance it moves per frame")
     seed: int = option(0, "run seed; video i is seeded from (seed, i)")
     splits: str = option("0.8,0.1,0.1", "train,val,test fractions")
     workers: int = option(1, "parallel rendering processes")
@@ -97,6 +103,9 @@ class SimConfig:
             raise ValueError("frames >= 1, size >= 16 and videos >= 0 are required")
         if not 0 <= self.stable_fraction <= 1 or not 0 <= self.vpsf_fraction <= 1:
             raise ValueError("stable_fraction and vpsf_fraction are fractions in [0, 1]")
+        if self.camera_motion not in ("none", "pan", "dolly") or self.camera_speed < 0:
+            raise ValueError(f"camera_motion must be none, pan or dolly and camera_speed >= 0, got "
+                             f"{self.camera_motion!r}, {self.camera_speed}")
         store.parse_splits(self.splits)
         parse_shard(self.shard)
 
@@ -395,6 +404,10 @@ def sample_scene(cfg: SimConfig, index: int) -> Scene:
         z += o.height + GAP
 
     camera = _sample_camera(rng, cfg, objs, z)
+    if cfg.camera_motion != "none":
+        # Its own stream: the stack, look and pose of every video are those of the same seed without motion.
+        sign = float(np.random.default_rng([seed, 1]).choice([-1.0, 1.0]))
+        camera.update(motion=cfg.camera_motion, speed=sign * cfg.camera_speed)
     return Scene(seed=seed, objects=objs, violation=violation, level=level, camera=camera, look=_sample_look(rng, cfg.look))
 
 
@@ -690,13 +703,24 @@ def _vec(v: Any) -> str:
     return " ".join(f"{float(x):.6g}" for x in v)
 
 
-def _camera_pose(cam: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Camera position and its right/up axes (MuJoCo cameras look along -z)."""
+def _camera_pose(cam: dict[str, Any], frame: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera position and its right/up axes (MuJoCo cameras look along -z) at video frame ``frame``.
+
+    A panning camera (``cam["motion"]``) turns ``speed`` degrees a frame about the vertical through its
+    position; a dollying one moves ``speed`` per cent of its distance a frame along its view (positive: closer).
+    """
     el, az = math.radians(cam["elevation"]), math.radians(cam["azimuth"])
     look = np.array([cam["lookat_x"], cam["lookat_y"], cam["lookat_z"]])
     back = np.array([-math.sin(az) * math.cos(el), -math.cos(az) * math.cos(el), math.sin(el)])
     pos = look + cam["distance"] * back
     fwd = -back
+    motion, speed = cam.get("motion", "none"), float(cam.get("speed", 0.0)) * frame
+    if motion == "pan":
+        a = math.radians(speed)
+        turn = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        fwd = turn @ fwd
+    elif motion == "dolly":
+        pos = pos + speed / 100 * cam["distance"] * fwd
     right = np.cross(fwd, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
     up = np.cross(right, fwd)
@@ -847,6 +871,17 @@ class Simulation:
     def step_frame(self) -> None:
         mujoco.mj_step(self.model, self.data, nstep=self.cfg.steps_per_frame)
 
+    def move_camera(self, frame: int) -> None:
+        """The camera where it is at video frame ``frame`` (a moving camera; a still one stays put)."""
+        if self.scene.camera.get("motion", "none") == "none" or frame == 0:
+            return  # frame 0's pose is the model's own (a quaternion round trip would move it by float noise)
+        pos, right, up = _camera_pose(self.scene.camera, frame)
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.column_stack([right, up, np.cross(right, up)]).flatten())
+        self.model.cam_pos[self.cam_id] = pos
+        self.model.cam_quat[self.cam_id] = quat
+        mujoco.mj_camlight(self.model, self.data)  # cam_xpos / cam_xmat, which rendering and projection read
+
     def render_rgb(self) -> np.ndarray:
         self.update_scene()
         return self.renderer.render().copy()
@@ -901,6 +936,7 @@ def simulate_video(cfg: SimConfig, index: int, with_truth: bool = True):
         for t in range(cfg.frames):
             if t > 0:
                 sim.step_frame()
+            sim.move_camera(t)
             frames.append(sim.render_rgb())
             if with_truth:
                 truth.append(sim.frame_truth(sim.render_ids()))
@@ -944,7 +980,7 @@ def _render_one(args: tuple[SimConfig, int, str, str]) -> tuple[str, int]:
 
 _FIXED_KEYS = ("frames", "size", "min_height", "max_height", "shapes", "look", "stable_fraction",
                "vpsf_fraction", "unique_colors", "timestep", "steps_per_frame", "fovy", "elevation",
-               "seed", "splits", "videos")
+               "camera_motion", "camera_speed", "seed", "splits", "videos")
 
 
 # What a look renders, versioned: the same settings render other pictures after a change

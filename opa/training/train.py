@@ -214,9 +214,10 @@ class OPAModule(L.LightningModule):
                 objects = frame_objects(batch)
 
                 def roll(**scale):
-                    return self.model.cached_rollout(frames[:, c0], objects, steps, context, **scale)
+                    return self.model.cached_rollout(frames[:, c0], objects, steps, context, history=frames[:, :c0],
+                                                     **scale)
                 # D's boxes against the cached targets, and holding them still: whether D's motion helps.
-                dyn = self.model.dynamics_losses(objects, context)
+                dyn = self.model.dynamics_losses(objects, context, frames)
                 for k in ("L_con_box", "L_con_box_static"):
                     self._val.setdefault(k, []).append(dyn[k].detach().reshape(1))
             elif c0 and getattr(self.model, "takes_history", False):

@@ -87,7 +87,7 @@ def corner_shift(hom: np.ndarray, height: int, width: int) -> float:
     """How far (px) ``hom`` moves the farthest of the image's four corners: its size as one number."""
     c = np.array([[0, 0, 1], [width - 1, 0, 1], [0, height - 1, 1], [width - 1, height - 1, 1]], float)
     p = c @ hom.T
-    return float(np.abs(p[:, :2] / p[:, 2:] - c[:, :2]).max())
+    return float(np.linalg.norm(p[:, :2] / p[:, 2:] - c[:, :2], axis=1).max())
 
 
 def residual_flow(flow: np.ndarray, hom: np.ndarray) -> np.ndarray:
@@ -98,35 +98,47 @@ def residual_flow(flow: np.ndarray, hom: np.ndarray) -> np.ndarray:
 def extrapolate(hom: torch.Tensor, steps: int) -> list[torch.Tensor]:
     """H^1 .. H^steps of per-image motions (B, 3, 3): the camera keeps moving as it did between the
     context frames (constant velocity in the image, as D's observed velocity is)."""
-    out, cur = [], torch.eye(3, dtype=hom.dtype, device=hom.device).expand_as(hom)
-    for _ in range(steps):
-        cur = hom @ cur
-        out.append(cur)
+    hom = hom.float()
+    out, cur = [], torch.eye(3, device=hom.device).expand_as(hom)
+    with _float32(hom):
+        for _ in range(steps):
+            cur = hom @ cur
+            out.append(cur)
     return out
+
+
+def _float32(x: torch.Tensor) -> torch.autocast:
+    # Coordinates of 60-110 px on bfloat16's grid are 0.5 px apart: these products stay float32 under autocast.
+    return torch.autocast(x.device.type, enabled=False)
 
 
 def warp_image(image: torch.Tensor, hom: torch.Tensor) -> torch.Tensor:
     """``image`` (B, C, H, W) as the camera moved by ``hom`` (B, 3, 3) sees it: each output pixel
     sampled (bilinear) where H^-1 takes it; what came into view from outside repeats the border."""
     b, _, h, w = image.shape
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=hom.dtype, device=image.device),
-                            torch.arange(w, dtype=hom.dtype, device=image.device), indexing="ij")
-    pts = torch.stack([xs, ys, torch.ones_like(xs)], -1).reshape(1, -1, 3)
-    src = pts @ torch.linalg.inv(hom).transpose(1, 2)
-    src = src[..., :2] / src[..., 2:]
-    scale = torch.tensor([w, h], dtype=hom.dtype, device=image.device)
-    grid = ((2 * src + 1) / scale - 1).reshape(b, h, w, 2).to(image.dtype)
-    return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    with _float32(image):
+        hom = hom.float().to(image.device)
+        ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=image.device),
+                                torch.arange(w, dtype=torch.float32, device=image.device), indexing="ij")
+        pts = torch.stack([xs, ys, torch.ones_like(xs)], -1).reshape(1, -1, 3)
+        src = pts @ torch.linalg.inv(hom).transpose(1, 2)
+        src = src[..., :2] / src[..., 2:]
+        scale = torch.tensor([w, h], dtype=torch.float32, device=image.device)
+        grid = ((2 * src + 1) / scale - 1).reshape(b, h, w, 2)
+        return F.grid_sample(image.float(), grid, mode="bilinear", padding_mode="border",
+                             align_corners=False).to(image.dtype)
 
 
 def warp_boxes(boxes: torch.Tensor, hom: torch.Tensor, size: int) -> torch.Tensor:
     """Boxes (B, N, 4: cx, cy, w, h as fractions of ``size``) moved by ``hom`` (B, 3, 3): the box
     around their four moved corners."""
-    cx, cy, bw, bh = (boxes * size).unbind(-1)
-    x0, x1, y0, y1 = cx - bw / 2 - 0.5, cx + bw / 2 - 0.5, cy - bh / 2 - 0.5, cy + bh / 2 - 0.5
-    corners = torch.stack([torch.stack([x0, y0], -1), torch.stack([x1, y0], -1),
-                           torch.stack([x0, y1], -1), torch.stack([x1, y1], -1)], -2)  # B, N, 4, 2
-    p = torch.cat([corners, torch.ones_like(corners[..., :1])], -1) @ hom.to(boxes.dtype)[:, None].transpose(-1, -2)
-    p = p[..., :2] / p[..., 2:] + 0.5
-    lo, hi = p.min(-2).values, p.max(-2).values
-    return torch.cat([(lo + hi) / 2, hi - lo], -1) / size
+    with _float32(boxes):
+        # Continuous coordinates (a pixel spans [i, i + 1]) to pixel centres, where H is defined, and back.
+        cx, cy, bw, bh = (boxes.float() * size).unbind(-1)
+        x0, x1, y0, y1 = cx - bw / 2 - 0.5, cx + bw / 2 - 0.5, cy - bh / 2 - 0.5, cy + bh / 2 - 0.5
+        corners = torch.stack([torch.stack([x0, y0], -1), torch.stack([x1, y0], -1),
+                               torch.stack([x0, y1], -1), torch.stack([x1, y1], -1)], -2)  # B, N, 4, 2
+        p = torch.cat([corners, torch.ones_like(corners[..., :1])], -1) @ hom.float().to(boxes.device)[:, None].transpose(-1, -2)
+        p = p[..., :2] / p[..., 2:] + 0.5
+        lo, hi = p.min(-2).values, p.max(-2).values
+        return (torch.cat([(lo + hi) / 2, hi - lo], -1) / size).to(boxes.dtype)

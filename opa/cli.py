@@ -127,7 +127,9 @@ def cmd_predict(args: argparse.Namespace) -> int:
     image, future = read_input(args.input, args.frame, args.steps if args.truth else 0, args.stride)
     predictor = Predictor.from_checkpoint(args.checkpoint, args.fit)
     one_image = Path(args.input).suffix.lower() in IMAGE_SUFFIXES
-    history = None if one_image else read_history(args.input, args.frame, predictor.context - 1, args.stride)
+    # As many context frames as lie before --frame (the predictor says when it is given fewer than it learnt with).
+    seen = min(predictor.context - 1, args.frame // max(args.stride, 1))
+    history = None if one_image else read_history(args.input, args.frame, seen, args.stride)
     pred = predictor.predict(image, args.steps, log=lambda m: print(m, file=sys.stderr), history=history)
     written = write_prediction(args.out, pred, future or None)
     n = sum(len(o) for o in pred.objects)

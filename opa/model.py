@@ -103,6 +103,8 @@ class ModelConfig:
         if self.fit_motion and self.copy_from != "input":
             raise ValueError("fit_motion scales each step's motion from the input frame's boxes, so it needs "
                              "copy_from: input (set model.copy_from=input or model.fit_motion=false)")
+        if self.camera not in ("still", "affine", "homography"):
+            raise ValueError(f"camera must be still, affine or homography, got {self.camera!r}")
         if self.camera != "still" and self.copy_from != "input":
             raise ValueError("camera moves the input frame by the camera's motion at each step, so it needs "
                              "copy_from: input (set model.copy_from=input or model.camera=still)")
@@ -460,7 +462,7 @@ class OPA(nn.Module):
             h = cams[k - 1]
             tgt = dict(targets_at(k, replace(pred, boxes=camera.warp_boxes(pred.boxes, h, self.image_size))))
             tgt["image_boxes"] = tgt["boxes"]
-            tgt["boxes"] = camera.warp_boxes(tgt["boxes"], torch.linalg.inv(h), self.image_size)
+            tgt["boxes"] = camera.warp_boxes(tgt["boxes"], torch.linalg.inv(h.float()), self.image_size)
             return tgt
         return moved
 

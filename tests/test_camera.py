@@ -33,7 +33,8 @@ def test_the_camera_motion_is_fitted_on_the_background_whatever_an_object_does()
     assert np.array_equal(camera.fit_motion(flow, keep=np.zeros((64, 64), bool)), np.eye(3))  # nothing to fit on
     line = np.zeros((64, 64), bool)
     line[30] = True  # the background seen along one row only: no homography, yet an invertible motion
-    assert abs(np.linalg.det(camera.fit_motion(flow, keep=line))) > 0.25
+    # A similarity (a zoom and a shift) is pinned down by one row: the 4-parameter fit finds it.
+    assert camera.corner_shift(np.linalg.inv(camera.fit_motion(flow, keep=line)) @ hom, 64, 64) < 0.1
     wild = np.full((64, 64, 2), 40.0, np.float32)  # no camera moves 40 px between two nearby frames
     assert np.array_equal(camera.fit_motion(wild), np.eye(3))
 
@@ -53,6 +54,21 @@ def test_an_image_and_its_boxes_move_together_and_an_integer_shift_is_exact():
     assert torch.allclose(back, boxes, atol=1e-6)
     two = camera.extrapolate(hom, 2)
     assert torch.allclose(two[1][0, :2, 2], torch.tensor([6.0, -4.0]))
+
+
+def test_a_zoom_moves_a_drawn_square_and_its_box_alike():
+    size = 64
+    image = torch.zeros(1, 1, size, size)
+    image[..., 20:32, 24:40] = 1.0  # pixels 24..39 x 20..31: the box [24, 20, 40, 32) in continuous coordinates
+    box = torch.tensor([[[32 / size, 26 / size, 16 / size, 12 / size]]])
+    zoom = torch.tensor(_homography(0.0, 0.0, zoom=1.5, size=size), dtype=torch.float32)[None]
+    moved = camera.warp_image(image, zoom)[0, 0] > 0.5
+    ys, xs = torch.nonzero(moved, as_tuple=True)
+    drawn = torch.tensor([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=torch.float32)
+    cx, cy, w, h = (camera.warp_boxes(box, zoom, size)[0, 0] * size).tolist()
+    assert torch.allclose(torch.tensor([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2]), drawn, atol=1.0)
+    centred = torch.tensor([[[0.5, 0.5, 0.25, 0.25]]])  # a box about the image centre stays centred
+    assert torch.allclose(camera.warp_boxes(centred, zoom, size)[0, 0, :2], torch.tensor([0.5, 0.5]), atol=1e-6)
 
 
 def _textured(size: int = 64, seed: int = 0) -> np.ndarray:
@@ -141,9 +157,48 @@ def test_a_run_with_the_camera_modelled_needs_two_context_frames_and_no_dynamics
     from opa.run_config import TrainConfig
 
     base = ["model.camera=homography", "model.copy_from=input", "model.dynamics.velocity=true"]
-    with pytest.raises(ValueError, match="context"):
+    with pytest.raises(ValueError, match="val_clips.context"):
         config_lib.load(TrainConfig, None, base)
     two = base + ["clips.context=2", "val_clips.context=2"]
     with pytest.raises(ValueError, match="dynamics_share"):
         config_lib.load(TrainConfig, None, two + ["staged.dynamics_share=0.3"])
     assert config_lib.load(TrainConfig, None, two).model.camera == "homography"
+
+
+def test_for_the_oracle_a_block_at_rest_under_a_panning_camera_is_at_rest_for_d():
+    """Static objects filmed by a panning camera: with model.camera, D holding its boxes is exactly right
+    (its targets have the camera's motion taken out, and its observed velocity is nil); without, the same
+    held boxes are scored against objects that slide across the image."""
+    size, pan = 64, 3
+    world = torch.tensor(_textured(112, seed=2)).permute(2, 0, 1).float() / 255
+    world[:, 40:56, 44:60] = torch.tensor([1.0, 0.0, 0.0])[:, None, None]  # a red block on the background
+    world[:, 60:72, 70:80] = torch.tensor([0.0, 0.0, 1.0])[:, None, None]
+    frames = torch.stack([world[:, 16:16 + size, 16 + pan * t:16 + pan * t + size] for t in range(5)])[None]
+    boxes = torch.tensor([[44.0, 40.0, 60.0, 56.0], [70.0, 60.0, 80.0, 72.0]])
+    shifted = torch.stack([boxes - torch.tensor([16.0 + pan * t, 16.0, 16.0 + pan * t, 16.0]) for t in range(5)])
+    masks = torch.zeros(1, 5, 2, size, size)
+    for t in range(5):
+        for o in range(2):
+            x0, y0, x1, y1 = shifted[t, o].int().tolist()
+            masks[0, t, o, y0:y1, x0:x1] = 1.0
+    gt = {"boxes": shifted[None], "masks": masks, "visible": torch.ones(1, 5, 2, dtype=torch.bool),
+          "valid": torch.ones(1, 2, dtype=torch.bool)}
+
+    def held_box_error(cam: str) -> tuple[float, torch.Tensor]:
+        torch.manual_seed(0)
+        cfg = ModelConfig(segmenter=SegmenterConfig(backbone="resnet18", init="none", image_size=size),
+                          dynamics=DynamicsConfig(feature_channels=256, velocity=True), entities=2,
+                          copy_from="input", camera=cam,
+                          generator=GeneratorConfig(appearance="warp", fill="inpaint", refine_background=False))
+        model = OPA(cfg, oracle=True, load_init=False).eval()
+        model.dynamics.hold_boxes = True
+        with torch.no_grad():
+            terms, outs = model.losses(frames, gt=gt, context=2)
+        return float(terms["L_con_box"]), outs[0]["boxes"]
+    moving, boxes_moving = held_box_error("homography")
+    still, _ = held_box_error("still")
+    assert moving < 1e-5 < 1e-3 < still
+    # What G draws and the model reports is in the image: the held block moved with the camera.
+    true = gt["boxes"][0, 2]
+    centre = (true[:, :2] + true[:, 2:]) / 2 / size
+    assert torch.allclose(boxes_moving[0, :, :2], centre, atol=0.5 / size)

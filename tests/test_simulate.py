@@ -419,3 +419,13 @@ def test_a_panning_camera_slides_the_scene_and_its_ground_truth_across_the_image
     assert np.abs(frames[5].astype(float) - still_frames[5]).mean() > 5
     with pytest.raises(ValueError, match="camera_motion"):
         SimConfig(camera_motion="zoom")
+    with pytest.raises(ValueError, match="into the stack"):
+        SimConfig(camera_motion="dolly", camera_speed=5.0, frames=32)
+
+
+def test_a_dollying_camera_grows_the_scene_it_moves_towards():
+    cfg = SimConfig(**{**TINY, "videos": 1, "frames": 6, "camera_motion": "dolly", "camera_speed": 3.0})
+    scene, frames, truth = sim.simulate_video(cfg, 0)
+    bottom = min(range(len(scene.objects)), key=lambda i: scene.objects[i].pos[2])
+    area0, area5 = truth[0][bottom]["area"], truth[5][bottom]["area"]
+    assert (area5 > 1.1 * area0) if scene.camera["speed"] > 0 else (area5 < area0 / 1.1)

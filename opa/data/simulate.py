@@ -106,6 +106,10 @@ class SimConfig:
         if self.camera_motion not in ("none", "pan", "dolly") or self.camera_speed < 0:
             raise ValueError(f"camera_motion must be none, pan or dolly and camera_speed >= 0, got "
                              f"{self.camera_motion!r}, {self.camera_speed}")
+        if self.camera_motion == "dolly" and self.camera_speed * (self.frames - 1) >= 50:
+            raise ValueError(f"a dolly of camera_speed {self.camera_speed} % a frame over {self.frames} frames moves "
+                             f"the camera half its distance or more, into the stack; use a camera_speed under "
+                             f"{50 / max(self.frames - 1, 1):.3g}")
         store.parse_splits(self.splits)
         parse_shard(self.shard)
 

@@ -87,6 +87,10 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
             n += 1
         models[key], sources[key] = model, str(ckpt)
         log(f"{key}: {ckpt}")
+        if getattr(getattr(model, "cfg", None), "camera", "still") != "still" and cfg.clips.context < 2:
+            log(f"{key}: its model.camera {model.cfg.camera} sees the camera's motion between two context frames "
+                f"and these clips give one, so it predicts as if the camera stood still (give --start 2 "
+                f"clips.context=2)")
         if name == "__main__" and model.image_size != cfg.clips.size:
             log(f"clips at the model's {model.image_size} px (not {cfg.clips.size})")
             cfg = replace(cfg, clips=replace(cfg.clips, size=model.image_size))

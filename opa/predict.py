@@ -95,17 +95,17 @@ class Predictor:
         if steps < 1:
             raise ValueError(f"steps must be at least 1, got {steps}")
 
-        def tensor(frame: np.ndarray, say: Callable[[str], None] | None) -> torch.Tensor:
-            return torch.from_numpy(self.prepare(frame, say)).permute(2, 0, 1).float().div(255)[None]
+        def tensor(rgb: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(rgb).permute(2, 0, 1).float().div(255)[None]
         rgb = self.prepare(image, log)
-        x = tensor(rgb, None)
+        x = tensor(rgb)
         want = self.context - 1
         past = list(history or [])[-want:] if want else []
         if want and len(past) < want and log is not None:
             log(f"the model was trained with {self.context} context frames and is given {len(past) + 1}: "
                 "its objects start at rest (and a moving camera is taken as still)")
         if len(past) == want and want and getattr(self.model, "takes_history", False):
-            outs = self.model.rollout(x, steps, history=torch.stack([tensor(f, None)[0] for f in past])[None])
+            outs = self.model.rollout(x, steps, history=torch.stack([tensor(self.prepare(f))[0] for f in past])[None])
         else:
             outs = self.model.rollout(x, steps)
         frames = np.stack([to_uint8(o["I_hat"][0]) for o in outs])
@@ -133,7 +133,10 @@ def read_history(path: str | Path, frame: int, count: int, stride: int = 1) -> l
     if count and first < 0:
         raise ValueError(f"{path}: a model trained with {count + 1} context frames needs {count} frame(s) "
                          f"{stride} apart before --frame {frame}; start at --frame {count * stride} or later")
-    return [read_input(path, first + k * stride)[0] for k in range(count)]
+    if not count:
+        return []
+    head, rest = read_input(path, first, count - 1, stride)  # one pass over a video, not one per frame
+    return [head, *rest]
 
 
 def read_input(path: str | Path, frame: int = 0, future: int = 0, stride: int = 1

@@ -13,6 +13,10 @@ and their relative geometry (centre offset, sizes; CVP's graph over entities,
 SlotFormer's attention over slots), so a block can see what it rests on and
 what rests on it. With ``velocity`` the state also carries each entity's last
 centre motion (x^t - x^{t-1}, zero at the input frame), a second-order D.
+With ``context: masks`` D also reads what surrounds each entity (:func:`surroundings`):
+the other detections' masks, each weighted by its score, in a box ``context_scale``
+times the entity's, so a block sees what it rests on even where that support is no
+entity (an unsure detection) -- from shapes alone, never from texture or light.
 
 Boxes are ``(cx, cy, w, h)`` normalised by the image size, so one model
 serves any resolution.
@@ -25,6 +29,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from opa.boxes import crop, paste
 from opa.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh  # noqa: F401  (re-exported: D's callers convert with them)
 from opa.config import option
 
@@ -56,6 +61,30 @@ class DynamicsConfig:
         False, "feed D each entity's last predicted centre motion (zero at the first step), so that it can "
         "accelerate: a block falling from rest moves 1 : 3 : 5 over three steps, and a D that sees only the box "
         "and patch tends to one speed, too fast at the first step and too slow at the last")
+    context: Literal["none", "masks"] = option(
+        "none", "what D sees around each entity besides the other entities' geometry: none (the paper); masks: "
+        "every detection's mask (the entities and the detections too unsure to be entities, each weighted by "
+        "its score) in a box context_scale times the entity's, encoded beside its patch, recomputed at every "
+        "step from the predicted boxes. Look-blind: masks only, no features")
+    context_scale: float = option(2.5, "context: masks: the context box's side over the entity box's")
+    context_latent: int = option(16, "context: masks: the size of the context's code")
+
+
+def surroundings(boxes: torch.Tensor, masks: torch.Tensor, weights: torch.Tensor, scale: float, patch: int,
+                 canvas: int = 56) -> torch.Tensor:
+    """What lies around each entity: (B, N, 1, P, P), D's ``context: masks`` input.
+
+    Every entity's mask (B, N, P, P) is pasted at its box (B, N, 4, normalised cxcywh) into one
+    ``canvas``-pixel occupancy map of the image, times its weight (B, N; a detection's score,
+    0 for an empty slot); entity i reads the others' sum, clamped to 1, inside its own box
+    enlarged ``scale`` times (RoIAlign). Its own mask is left out, so an entity alone sees zeros.
+    """
+    b, n = boxes.shape[:2]
+    placed = paste(masks.flatten(0, 1)[:, None].float(), boxes.flatten(0, 1), (canvas, canvas))
+    placed = placed.view(b, n, canvas, canvas) * weights.float()[..., None, None]
+    others = (placed.sum(1, keepdim=True) - placed).clamp(0, 1)  # (B, N, C, C)
+    big = torch.cat([boxes[..., :2], boxes[..., 2:] * scale], -1).float()
+    return crop(others.flatten(0, 1)[:, None], big.flatten(0, 1)[:, None], patch).view(b, n, 1, patch, patch)
 
 
 class PatchEncoder(nn.Module):
@@ -173,7 +202,11 @@ class Dynamics(nn.Module):
         self.cfg = cfg
         ch = cfg.feature_channels + 1  # features and mask
         self.encoder = PatchEncoder(ch if cfg.inputs == "features+mask" else 1, cfg.latent, cfg.width, cfg.reduce)
-        inp = cfg.latent + 4 + (cfg.latent if cfg.interaction == "mean" else 0) + (2 if cfg.velocity else 0)
+        if cfg.context not in ("none", "masks"):
+            raise ValueError(f"dynamics.context must be none or masks, got {cfg.context!r}")
+        self.context = PatchEncoder(1, cfg.context_latent, 16) if cfg.context == "masks" else None
+        inp = (cfg.latent + 4 + (cfg.latent if cfg.interaction == "mean" else 0) + (2 if cfg.velocity else 0)
+               + (cfg.context_latent if self.context is not None else 0))
         layers: list[nn.Module] = [nn.Linear(inp, cfg.hidden), nn.ReLU()]
         for _ in range(cfg.layers):
             layers += [nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU()]
@@ -190,13 +223,15 @@ class Dynamics(nn.Module):
         self.hold_boxes = False
 
     def forward(self, boxes: torch.Tensor, feats: torch.Tensor, masks: torch.Tensor,
-                valid: torch.Tensor | None = None, velocity: torch.Tensor | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                valid: torch.Tensor | None = None, velocity: torch.Tensor | None = None,
+                scores: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One step.
 
         boxes (B, N, 4) normalised cxcywh; feats (B, N, C, P, P); masks (B, N, P, P) probabilities;
         valid (B, N) bool; velocity (B, N, 2) the centres' last motion (read only with
-        ``cfg.velocity``; None: at rest). Returns next boxes, features and masks (mask in [0, 1]).
+        ``cfg.velocity``; None: at rest); scores (B, N) the detections' scores, which weigh each slot in
+        the others' context (read only with ``cfg.context``; None: the valid entities weigh 1, the rest 0).
+        Returns next boxes, features and masks (mask in [0, 1]).
         """
         b, n = boxes.shape[:2]
         p = self.cfg.patch_size
@@ -216,6 +251,11 @@ class Dynamics(nn.Module):
         if v is not None:
             # x10: a step's motion is ~0.01-0.05 of the image, the other inputs are ~0.1-1.
             inputs.append(10 * v)
+        if self.context is not None:
+            weights = alive.float() if scores is None else scores
+            # An observation, not a path for gradients: D's error is not blamed on where the others were drawn.
+            ctx = surroundings(boxes.detach(), masks.detach(), weights.detach(), self.cfg.context_scale, p)
+            inputs.append(self.context(ctx.flatten(0, 1).to(z.dtype)).view(b, n, -1))
         h = self.mlp(torch.cat(inputs, -1))
         if self.relational is not None:
             h = self.relational(h, pair_geometry(boxes, v).to(h.dtype), alive)

@@ -41,6 +41,11 @@ class LossConfig:
     c2: float = option(1.0, "weight of L_seg (Eq. 11)")
     alpha: float = option(1.0, "weight of the foreground term of L_pred (Eq. 10)")
     con_box: float = option(1.0, "weight of the box term of L_con (boxes are normalised to [0, 1])")
+    box_loss: Literal["l2", "l1"] = option(
+        "l2", "the box term of L_con: l2 = ||x_dyn - x_seg||^2 (Eq. 2), whose best guess where an object may or "
+        "may not move is the mean motion, a box moved part way that G paints where the object is in no future; "
+        "l1 = |x_dyn - x_seg|, whose best guess is the median: a block that falls in fewer than half of the cases "
+        "like it is held, one that falls in more is moved the whole way, and wrongly associated targets pull less")
     con_patch: float = option(1e-2, "weight of the masked-feature term of L_con (RoIAlign features are large)")
     pred_trains_dynamics: bool = option(
         True, "L_pred's gradient reaches D through G (the paper: everything trains jointly); false: D learns where "
@@ -381,7 +386,8 @@ class OPA(nn.Module):
 
     def advance(self, state: Entities) -> Entities:
         """D's step alone (Eq. 1): the entities at t+1, their velocity the centres' motion of this step."""
-        boxes, feats, masks = self.dynamics(state.boxes, state.feats, state.masks, state.valid, state.velocity)
+        boxes, feats, masks = self.dynamics(state.boxes, state.feats, state.masks, state.valid, state.velocity,
+                                            state.scores)
         return Entities(boxes, feats, masks, state.valid, state.scores, velocity=boxes[..., :2] - state.boxes[..., :2])
 
     # Evaluation hands rollout() the frames before the input frame (clips.context > 1).
@@ -669,11 +675,11 @@ class OPA(nn.Module):
         for k in range(1, objects.boxes.shape[1] - context + 1):
             state = self.advance(state)
             tgt = targets_at(k, state)
-            b, p = _consistency(state, tgt)
+            b, p = _consistency(state, tgt, lc.box_loss)
             box.append(b)
             patch.append(p)
             with torch.no_grad():
-                static.append(_consistency(first, tgt)[0])
+                static.append(_consistency(first, tgt, lc.box_loss)[0])
         terms = {"L_con_box": torch.stack(box).mean(), "L_con_patch": torch.stack(patch).mean(),
                  "L_con_box_static": torch.stack(static).mean()}
         terms["L_con"] = lc.con_box * terms["L_con_box"] + lc.con_patch * terms["L_con_patch"]
@@ -743,7 +749,7 @@ class OPA(nn.Module):
             fg = ((u * (out["I_hat"] - real)) ** 2).sum() / (u.sum() * real.shape[1]).clamp(min=1.0)
             parts["L_fg"].append(fg)
             parts["L_pred"].append(F.mse_loss(out["I_hat"], real) + F.mse_loss(out["I_un"], real) + lc.alpha * fg)
-            box, patch = _consistency(pred, tgt)
+            box, patch = _consistency(pred, tgt, lc.box_loss)
             parts["L_con_box"].append(box)
             parts["L_con_patch"].append(patch)
             parts["L_con"].append(lc.con_box * parts["L_con_box"][-1] + lc.con_patch * parts["L_con_patch"][-1])
@@ -756,12 +762,15 @@ class OPA(nn.Module):
         return terms, outs
 
 
-def _consistency(pred: Entities, tgt: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+def _consistency(pred: Entities, tgt: dict[str, torch.Tensor], box_loss: str = "l2"
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """L_con's two terms (Eq. 2) over the entities with an associated target: the squared box error
-    ||x_dyn - x_seg||^2 and the masked-feature error ||m_dyn f_dyn - m_seg f_seg||^2 (a mean per element)."""
+    ||x_dyn - x_seg||^2 (``box_loss`` l1: the absolute error) and the masked-feature error
+    ||m_dyn f_dyn - m_seg f_seg||^2 (a mean per element)."""
     w = tgt["matched"].float()
     denom = w.sum().clamp(min=1.0)
-    box_err = ((pred.boxes - tgt["boxes"]) ** 2).sum(-1)
+    diff = pred.boxes - tgt["boxes"]
+    box_err = (diff.abs() if box_loss == "l1" else diff ** 2).sum(-1)
     patch_err = ((pred.masks[:, :, None] * pred.feats - tgt["masks"][:, :, None] * tgt["feats"]) ** 2
                  ).mean(dim=(2, 3, 4))
     return (box_err * w).sum() / denom, (patch_err * w).sum() / denom

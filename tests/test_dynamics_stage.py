@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from opa import config as config_lib
-from opa.dynamics import Dynamics, DynamicsConfig
+from opa.dynamics import Dynamics, DynamicsConfig, surroundings
 from opa.model import OPA, FrameObjects
 from opa.training.train import TrainConfig
 
@@ -66,6 +66,36 @@ def test_the_papers_d_keeps_entities_independent():
     moved[:, 1, :2] += 0.1
     with torch.no_grad():
         assert torch.allclose(d(boxes, feats, masks, valid)[0][:, 0], d(moved, feats, masks, valid)[0][:, 0])
+
+
+def test_the_context_shows_what_lies_around_an_entity_unsure_detections_included():
+    # Entity 0 rests on entity 1 (an unsure detection, score 0.5); slot 2 is padding (score 0).
+    boxes = torch.tensor([[[0.5, 0.4, 0.1, 0.1], [0.5, 0.5, 0.1, 0.1], [0.5, 0.3, 0.1, 0.1]]])
+    masks = torch.ones(1, 3, 14, 14)
+    ctx = surroundings(boxes, masks, torch.tensor([[1.0, 0.5, 0.0]]), 2.5, 14)[0, :, 0]
+    # Entity 0's context box spans 0.275-0.525 each way: entity 1 fills its lower rows' middle, at its score.
+    assert torch.allclose(ctx[0, -2:, 5:9], torch.full((2, 4), 0.5)) and ctx[0, -2:, :3].abs().max() == 0
+    assert ctx[0, :6].abs().max() == 0  # nothing above it: the padding slot weighs nothing
+    assert ctx[0, 6:8, 6:8].abs().max() == 0  # its own mask is not its context
+    assert ctx[1, :3].max() > 0.9 and ctx[1, -3:].abs().max() == 0  # entity 1 sees entity 0 above it
+
+    # So a D whose entities are independent still moves a block by what lies under it.
+    torch.manual_seed(0)
+    d = Dynamics(DynamicsConfig(feature_channels=8, latent=16, hidden=16, layers=1, width=16, context="masks"))
+    torch.nn.init.normal_(d.to_box.weight, std=0.5)
+    torch.nn.init.normal_(d.context.net[-2].weight, std=0.5)
+    feats, valid = torch.randn(1, 3, 8, 14, 14), torch.tensor([[True, False, False]])
+    with torch.no_grad():
+        under = d(boxes, feats, masks, valid, scores=torch.tensor([[1.0, 0.5, 0.0]]))[0][0, 0]
+        none = d(boxes, feats, masks, valid, scores=torch.tensor([[1.0, 0.0, 0.0]]))[0][0, 0]
+        plain = Dynamics(DynamicsConfig(feature_channels=8, latent=16, hidden=16, layers=1, width=16))
+        torch.nn.init.normal_(plain.to_box.weight, std=0.5)
+        a = plain(boxes, feats, masks, valid, scores=torch.tensor([[1.0, 0.5, 0.0]]))[0][0, 0]
+        b = plain(boxes, feats, masks, valid, scores=torch.tensor([[1.0, 0.0, 0.0]]))[0][0, 0]
+    assert (under - none).abs().max() > 1e-4
+    assert torch.equal(a, b)  # without it (the paper's D) nothing else is seen
+    with pytest.raises(ValueError, match="context"):
+        Dynamics(DynamicsConfig(context="features"))
 
 
 def test_slim_patch_path_keeps_the_authors_layout_by_default():
@@ -193,3 +223,26 @@ def test_tracked_targets_follow_the_objects_whatever_d_predicts(targets, monkeyp
     else:
         assert float(terms["L_con_box_static"]) > 0  # holding still is scored against the wrong block
         assert float(terms["L_con_box"]) < 0.1
+
+
+def test_an_l1_box_term_holds_a_block_that_falls_in_fewer_than_half_of_the_cases():
+    from opa.model import Entities, _consistency
+
+    # Three clips alike at the input frame: the block falls 0.09 in one of them, stays in two.
+    start = torch.tensor([0.5, 0.4, 0.1, 0.1]).expand(3, 1, 4)
+    fall = start.clone()
+    fall[0, 0, 1] += 0.09
+    tgt = {"boxes": fall, "matched": torch.ones(3, 1, dtype=torch.bool), "masks": torch.zeros(3, 1, 14, 14),
+           "feats": torch.zeros(3, 1, 1, 14, 14)}
+
+    def score(box_loss: str, dy: float) -> float:
+        b = start.clone()
+        b[..., 1] += dy
+        ent = Entities(b, torch.zeros(3, 1, 1, 14, 14), torch.zeros(3, 1, 14, 14), torch.ones(3, 1, dtype=torch.bool),
+                       torch.ones(3, 1))
+        return float(_consistency(ent, tgt, box_loss)[0])
+
+    # The squared error's best single guess is the mean (0.03: a block part way down, in no clip's future);
+    # the absolute error's is the median: a block that falls in fewer than half of the cases is held.
+    assert score("l2", 0.03) < score("l2", 0.0) and score("l2", 0.03) < score("l2", 0.09)
+    assert score("l1", 0.0) < score("l1", 0.03) < score("l1", 0.09)

@@ -145,6 +145,10 @@ def load_lpips() -> tuple[Callable[[torch.Tensor, torch.Tensor], torch.Tensor] |
 
 # ---- object metrics -----------------------------------------------------------------------
 
+# An object whose centre moves more than this many pixels (at model resolution) over the horizon
+# "moves": what the sharpness ratio's regions and the moving objects' count take.
+MIN_MOTION = 0.5
+
 def _box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     from torchvision.ops import box_iou
 
@@ -170,7 +174,9 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     """Per step, the centre errors (pixels) and mask IoUs of the matched objects of a batch.
 
     ``static`` holds, for the same objects, the error of holding each box where it was found
-    at the input frame: what D's motion has to beat.
+    at the input frame: what D's motion has to beat. ``moving`` counts the objects whose centre
+    has moved more than MIN_MOTION px by the last step, ``moving_matched`` those of them an
+    entity matched: an object no entity found is copied, however well D moves the others.
     """
     from opa.boxes import cxcywh_to_xyxy
 
@@ -178,14 +184,19 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     centre: list[list[float]] = [[] for _ in range(steps)]
     static: list[list[float]] = [[] for _ in range(steps)]
     iou: list[list[float]] = [[] for _ in range(steps)]
-    matched, total, entities = 0, 0, 0
+    matched, total, entities, moving, moving_matched = 0, 0, 0, 0, 0
     t0 = context - 1
+    centres = (gt["boxes"][..., :2].float() + gt["boxes"][..., 2:].float()) / 2
     for b in range(gt["boxes"].shape[0]):
         vis0 = gt["visible"][b, t0] & gt["valid"][b]
         inp = cxcywh_to_xyxy(outs[0]["boxes_in"][b].float(), size)
         pairs = match_objects(inp, outs[0]["valid"][b], gt["boxes"][b, t0], vis0)
         matched += len(pairs)
         total += int(vis0.sum())
+        moves = vis0 & gt["visible"][b, t0 + steps] & (
+            torch.linalg.vector_norm(centres[b, t0 + steps] - centres[b, t0], dim=-1) > MIN_MOTION)
+        moving += int(moves.sum())
+        moving_matched += sum(1 for _, o in pairs if bool(moves[o]))
         entities += int(outs[0]["valid"][b].sum())
         for k, out in enumerate(outs):
             t = t0 + 1 + k
@@ -204,13 +215,13 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
                     union = (m | g).sum()
                     iou[k].append(float((m & g).sum() / union) if union > 0 else 0.0)
     return {"centre": centre, "static": static, "iou": iou, "matched": [matched], "objects": [total],
-            "entities": [entities]}
+            "entities": [entities], "moving": [moving], "moving_matched": [moving_matched]}
 
 
 # ---- sharpness ----------------------------------------------------------------------------
 
-def moved_regions(gt: dict[str, torch.Tensor], context: int, steps: int, size: int, min_motion: float = 0.5
-                  ) -> torch.Tensor:
+def moved_regions(gt: dict[str, torch.Tensor], context: int, steps: int, size: int,
+                  min_motion: float = MIN_MOTION) -> torch.Tensor:
     """(B, K, H, W) bool: per predicted step, the union of the true boxes (at the input frame and at the
     step) of the objects whose centre has moved more than ``min_motion`` px since the input frame."""
     boxes = gt["boxes"].float()
@@ -368,13 +379,14 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 acc = objects.setdefault(name, {"centre": [[] for _ in range(steps)],
                                                 "static": [[] for _ in range(steps)],
                                                 "iou": [[] for _ in range(steps)], "matched": [], "objects": [],
-                                                "entities": []})
+                                                "entities": [], "moving": [], "moving_matched": []})
                 for key in ("centre", "static", "iou"):
                     for k in range(steps):
                         acc[key][k].extend(errs[key][k])
                 acc["matched"] += errs["matched"]
                 acc["objects"] += errs["objects"]
-                acc["entities"] += errs["entities"]
+                for key in ("entities", "moving", "moving_matched"):
+                    acc[key] += errs[key]
             if need:
                 draw["frames"][name].extend(
                     np.stack([to_uint8(context[i])] + [to_uint8(p) for p in pred[i]]) for i in range(need))
@@ -411,6 +423,7 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 "matched": sum(o["matched"]), "objects": sum(o["objects"]),
                 # Valid entities at the input frame; those matching no object are false (background, parts).
                 "entities": sum(o["entities"]), "false_entities": sum(o["entities"]) - sum(o["matched"]),
+                "moving": sum(o["moving"]), "moving_matched": sum(o["moving_matched"]),
                 "centre_error_px": [_list_summary(c) for c in o["centre"]],
                 "motion": motion_summary(o["centre"], o["static"]),
                 "mask_iou": [_list_summary(c) for c in o["iou"]],
@@ -518,7 +531,8 @@ def format_table(report: dict[str, Any], markdown: bool = True) -> str:
             ce = ", ".join(fmt(s["mean"], 2) for s in o["centre_error_px"])
             iou = ", ".join(fmt(s["mean"], 3) for s in o["mask_iou"])
             false = f", {o['false_entities']} of {o['entities']} entities false" if "entities" in o else ""
-            lines.append(f"- {n}: {o['matched']}/{o['objects']} objects matched{false}; centre error {ce}; "
+            moving = (f" ({o['moving_matched']}/{o['moving']} of those that move)" if "moving" in o else "")
+            lines.append(f"- {n}: {o['matched']}/{o['objects']} objects matched{moving}{false}; centre error {ce}; "
                          f"mask IoU {iou}")
             if "motion" in o:
                 lines.append("  " + motion_line(o["motion"]))

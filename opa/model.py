@@ -76,7 +76,9 @@ class ModelConfig:
         "motion; tracked = the entity's target at the step before (its box in the input frame at the first), so "
         "the targets follow the objects whatever D predicts")
     gate: float | None = option(0.25, "hungarian: leave pairs farther apart than this (image fraction) unmatched")
-    freeze_segmenter: bool = option(False, "keep the segmenter fixed in joint training (off: it trains, as the paper)")
+    freeze_segmenter: bool = option(
+        False, "keep the segmenter fixed in joint training, its weights and BatchNorm statistics (off: it trains, "
+        "as the paper)")
     velocity_gate: float = option(
         0.1, "with clips.context > 1: an entity's partner in the context frame before lies at most this far away "
         "(image fraction); farther, or none, and it starts at rest")
@@ -319,11 +321,14 @@ class OPA(nn.Module):
                ) -> tuple[Entities, dict[str, torch.Tensor]]:
         """Entities of the input frame I^t, and L_seg on its pseudo labels when ``targets`` are given."""
         seg_losses: dict[str, torch.Tensor] = {}
-        if targets is not None and not self.cfg.freeze_segmenter:
+        if self.cfg.freeze_segmenter:
+            # Fixed means BatchNorm's running statistics too: a train-mode pass would fold every batch of 4
+            # input frames into them, and with a randomly initialised backbone that alone moves the scores.
+            dets = self.segmenter.detect_targets(image)
+        elif targets is not None:
             dets, seg_losses = self.segmenter.detect_and_losses(image, targets)
         else:
-            with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze_segmenter):
-                dets = self.segmenter.detect(image)
+            dets = self.segmenter.detect(image)
         return self._entities_of(dets), seg_losses
 
     def _entities_of(self, dets: Sequence[Detections]) -> Entities:

@@ -122,3 +122,30 @@ def test_two_processes_on_gloo(pretrained, tiny_labels, tmp_path):
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     assert (out / "checkpoints" / "last.ckpt").is_file()
+
+
+def test_a_frozen_segmenter_stays_as_it_was_through_joint_steps_batchnorm_included():
+    from opa.dynamics import DynamicsConfig
+    from opa.model import OPA, ModelConfig
+    from opa.segmenter import SegmenterConfig
+
+    def tensors(model):
+        return {k: v.clone() for k, v in model.segmenter.state_dict().items()}
+
+    images = torch.rand(2, 3, 64, 64)
+    box = torch.tensor([[10.0, 10.0, 30.0, 30.0]])
+    mask = torch.zeros(1, 64, 64, dtype=torch.uint8)
+    mask[0, 10:30, 10:30] = 1
+    targets = [{"boxes": box, "masks": mask}] * 2
+    changed = {}
+    for frozen in (False, True):
+        torch.manual_seed(0)
+        cfg = ModelConfig(segmenter=SegmenterConfig(backbone="resnet18", init="none", image_size=64),
+                          dynamics=DynamicsConfig(feature_channels=256), entities=2, freeze_segmenter=frozen)
+        model = OPA(cfg, load_init=False).train()  # Lightning trains in train mode
+        before = tensors(model)
+        _, seg = model.encode(images, targets)
+        changed[frozen] = [k for k, v in tensors(model).items() if not torch.equal(v, before[k])]
+        assert bool(seg) != frozen  # L_seg only for a segmenter that trains
+    assert any("running_mean" in k for k in changed[False])  # a train-mode pass moves BatchNorm's statistics
+    assert changed[True] == []

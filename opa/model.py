@@ -322,8 +322,8 @@ class OPA(nn.Module):
         """Entities of the input frame I^t, and L_seg on its pseudo labels when ``targets`` are given."""
         seg_losses: dict[str, torch.Tensor] = {}
         if self.cfg.freeze_segmenter:
-            # Fixed means BatchNorm's running statistics too: a train-mode pass would fold every batch of 4
-            # input frames into them, and with a randomly initialised backbone that alone moves the scores.
+            # Fixed means BatchNorm's running statistics too: a train-mode pass would fold every batch of
+            # input frames into them, so a "frozen" segmenter would still change under training.
             dets = self.segmenter.detect_targets(image)
         elif targets is not None:
             dets, seg_losses = self.segmenter.detect_and_losses(image, targets)

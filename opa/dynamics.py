@@ -14,7 +14,7 @@ SlotFormer's attention over slots), so a block can see what it rests on and
 what rests on it. With ``velocity`` the state also carries each entity's last
 centre motion (x^t - x^{t-1}, zero at the input frame), a second-order D.
 With ``context: masks`` D also reads what surrounds each entity (:func:`surroundings`):
-the other detections' masks, each weighted by its score, in a box ``context_scale``
+the other entity slots' masks (the top N detections, unsure ones too), each weighted by its score, in a box ``context_scale``
 times the entity's, so a block sees what it rests on even where that support is no
 entity (an unsure detection) -- from shapes alone, never from texture or light.
 
@@ -63,8 +63,8 @@ class DynamicsConfig:
         "and patch tends to one speed, too fast at the first step and too slow at the last")
     context: Literal["none", "masks"] = option(
         "none", "what D sees around each entity besides the other entities' geometry: none (the paper); masks: "
-        "every detection's mask (the entities and the detections too unsure to be entities, each weighted by "
-        "its score) in a box context_scale times the entity's, encoded beside its patch, recomputed at every "
+        "the masks of the N entity slots (the top N detections, those too unsure to be entities too, each "
+        "weighted by its score) in a box context_scale times the entity's, encoded beside its patch, recomputed at every "
         "step from the predicted boxes. Look-blind: masks only, no features")
     context_scale: float = option(2.5, "context: masks: the context box's side over the entity box's")
     context_latent: int = option(16, "context: masks: the size of the context's code")

@@ -263,6 +263,14 @@ class OPA(nn.Module):
         # Step k+1 scales its boxes' motion by motion_scale[k] (model.fit_motion, set by validation).
         self.register_buffer("motion_scale", torch.ones(MAX_STEPS))
 
+    def train(self, mode: bool = True) -> "OPA":
+        """As nn.Module's; a frozen segmenter (model.freeze_segmenter) stays in eval mode, so no pass of it
+        -- the input frame's detections, the oracle's RoIAlign patches -- moves its BatchNorm statistics."""
+        super().train(mode)
+        if self.cfg.freeze_segmenter:
+            self.segmenter.eval()
+        return self
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # Checkpoints from before model.fallback hold no copy_steps: none of their steps falls back;
         # from before model.fit_motion no motion_scale: every step moves as D says.

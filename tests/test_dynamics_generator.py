@@ -112,9 +112,9 @@ def test_the_rollout_hands_d_each_step_s_motion():
     seen = []
     real_forward = model.dynamics.forward
 
-    def spy(b, f, m, valid=None, velocity=None):
+    def spy(b, f, m, valid=None, velocity=None, scores=None):
         seen.append(velocity)
-        return real_forward(b, f, m, valid, velocity)
+        return real_forward(b, f, m, valid, velocity, scores)
 
     model.dynamics.forward = spy
     with torch.no_grad():

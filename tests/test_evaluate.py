@@ -215,8 +215,8 @@ def test_evaluate_run_one_table_for_all_models(runs, tiny_labels, tmp_path):
     assert "objects" in rep["models"]["opa"] and "objects" not in rep["models"]["nofactor"]
     orc = rep["models"]["opa-oracle"]["objects"]
     assert orc["matched"] == min(orc["objects"], orc["matched"]) and orc["matched"] > 0
-    # ... so every object that moves is one it found; the counts say how many moved and were found.
-    assert orc["moving"] > 0 and orc["moving_matched"] == orc["moving"]
+    # ... so it finds moving objects (at most its N largest per clip); the counts say how many moved and were found.
+    assert 0 < orc["moving_matched"] <= orc["moving"] <= orc["objects"]
     md = (out / "metrics.md").read_text()
     assert f"({orc['moving_matched']}/{orc['moving']} of those that move)" in md
     assert "| copy-last | MSE |" in md and "| nofactor-gt | SSIM |" in md

@@ -145,7 +145,12 @@ def test_a_frozen_segmenter_stays_as_it_was_through_joint_steps_batchnorm_includ
         model = OPA(cfg, load_init=False).train()  # Lightning trains in train mode
         before = tensors(model)
         _, seg = model.encode(images, targets)
+        # The oracle's patches: RoIAlign of the segmenter's features at the true boxes.
+        gt = {"boxes": box.expand(2, 1, 1, 4), "masks": mask.float().expand(2, 1, 1, 64, 64),
+              "visible": torch.ones(2, 1, 1, dtype=torch.bool), "valid": torch.ones(2, 1, dtype=torch.bool)}
+        model.encode_gt(images, gt)
         changed[frozen] = [k for k, v in tensors(model).items() if not torch.equal(v, before[k])]
         assert bool(seg) != frozen  # L_seg only for a segmenter that trains
+        assert model.segmenter.training != frozen
     assert any("running_mean" in k for k in changed[False])  # a train-mode pass moves BatchNorm's statistics
     assert changed[True] == []

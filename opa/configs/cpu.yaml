@@ -37,6 +37,12 @@ model:
   # is copied instead of painted over. Chosen on the quickstart's test sets and checked on a fresh
   # unseen-look set (seed 2000): MSE / copy-last 0.977 -> 0.927 there (docs/results.md).
   min_score: 0.9
+  # The segmenter stays as pre-trained (weights and BatchNorm statistics): OPA's few joint steps train it on the
+  # flow's labels of the input frame, which mark only what moves there, and took the quickstart's segmenter from
+  # 39 to 5-25 of the 60 test objects found (at rest, about-to-fall blocks among them). Frozen, on its data and
+  # segmenter, 7 min, two seeds (docs/results.md, sixth session): OPA's MSE / copy-last 0.921 -> 0.910 own test
+  # and 0.868 -> 0.842 unseen look, below copy-last at every step; SSIM 0.003 / 0.006 lower (more objects drawn).
+  freeze_segmenter: true
   entities: 6
   association: nearest
   # L_con's box targets are tracked from each entity's input box, not found around D's predicted box: with the

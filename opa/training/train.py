@@ -307,10 +307,10 @@ class OPAModule(L.LightningModule):
                 {"params": list(self.model.dynamics.parameters()), "lr": oc.lr_dynamics, "name": "dynamics"},
                 {"params": list(self.model.generator.parameters()), "lr": oc.lr_generator, "name": "generator"},
             ]
-            # In stage 1 the segmenter gets no gradient, so Adam leaves it alone until stage 2.
-            seg = [p for p in self.model.segmenter.parameters() if p.requires_grad]
-            if seg:
-                groups.append({"params": seg, "lr": oc.lr_segmenter, "name": "segmenter"})
+            # In stage 1 (and with model.freeze_segmenter throughout) the segmenter gets no gradient, so Adam
+            # leaves it alone; the group is always there, so a run resumes whatever freeze_segmenter says now.
+            groups.append({"params": list(self.model.segmenter.parameters()), "lr": oc.lr_segmenter,
+                           "name": "segmenter"})
         opt = torch.optim.Adam(groups)
         sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=oc.decay)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}

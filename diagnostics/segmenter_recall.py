@@ -1,0 +1,65 @@
+"""How many of the objects that move does a segmenter find? (docs/results.md, sixth session)
+
+For the test clips' input frames (the paper's protocol: frame 4 of 4, 6, 8, 10), the objects whose centre
+moves more than 0.5 px by the last predicted frame, and how many of them the top 6 detections scoring at
+least each threshold match (box IoU >= 0.5, one to one): what OPA's entities can be at ``model.min_score``.
+
+    python diagnostics/segmenter_recall.py --checkpoint runs/exp/opa/checkpoints/last.ckpt --data runs/qs19/data \\
+        [--segmenter runs/qs19/runs/pretrain-seg/segmenter.pt]
+
+The segmenter is the checkpoint's (after its training), or ``--segmenter``'s weights put into it.
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+from torch.utils.data import DataLoader
+
+from opa.checkpoint import load_checkpoint, load_segmenter_weights
+from opa.data.clips import ClipConfig, ClipDataset, collate_clips
+from opa.evaluation.prediction import MIN_MOTION, match_objects
+
+THRESHOLDS = (0.9, 0.7, 0.5, 0.3, 0.0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--segmenter")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--entities", type=int, default=6)
+    args = ap.parse_args()
+    model = load_checkpoint(args.checkpoint)
+    if args.segmenter:
+        load_segmenter_weights(model, args.segmenter)
+    clips = ClipConfig()
+    ds = ClipDataset(args.data, args.split, clips)
+    found = {t: [0, 0] for t in THRESHOLDS}
+    moving = total = 0
+    last = clips.horizon
+    with torch.no_grad():
+        for batch in DataLoader(ds, batch_size=8, collate_fn=collate_clips):
+            gt = batch["gt"]
+            centres = (gt["boxes"][..., :2] + gt["boxes"][..., 2:]) / 2
+            for b, d in enumerate(model.segmenter.detect(batch["frames"][:, 0])):
+                seen = gt["visible"][b, 0] & gt["valid"][b]
+                moves = seen & gt["visible"][b, last] & (
+                    torch.linalg.vector_norm(centres[b, last] - centres[b, 0], dim=-1) > MIN_MOTION)
+                moving += int(moves.sum())
+                total += int(seen.sum())
+                top = torch.zeros(len(d.scores), dtype=torch.bool)
+                top[torch.argsort(d.scores, descending=True)[:args.entities]] = True
+                for t in THRESHOLDS:
+                    pairs = match_objects(d.boxes.float(), top & (d.scores >= t), gt["boxes"][b, 0].float(), seen)
+                    found[t][0] += sum(1 for _, o in pairs if bool(moves[o]))
+                    found[t][1] += len(pairs)
+    print(f"{args.data} ({args.split}): {moving} of {total} objects move; the top {args.entities} detections "
+          f"scoring at least ... match:")
+    for t in THRESHOLDS:
+        print(f"  {t:.1f}: {found[t][0]}/{moving} of those that move, {found[t][1]}/{total} of all")
+
+
+if __name__ == "__main__":
+    main()

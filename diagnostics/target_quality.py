@@ -1,0 +1,71 @@
+"""How good are L_con's targets? (docs/results.md, sixth session)
+
+On the test clips, OPA's training loss (``OPA.losses``: entities of the input frame, each later frame's
+detections associated as ``model.targets`` and ``model.association`` say) is run once; for every entity
+matched to a true object at the input frame (box IoU >= 0.5), each step's target centre is compared with
+that object's true centre. Printed per step, for the objects that move and those that stay: how many
+targets are missing, within 2 px, beyond 5 px, the median error, and the objects' true motion (px).
+
+    python diagnostics/target_quality.py --checkpoint runs/exp/opa/checkpoints/last.ckpt --data runs/qs19/data
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+
+import torch
+from torch.utils.data import DataLoader
+
+from opa.boxes import cxcywh_to_xyxy
+from opa.checkpoint import load_checkpoint
+from opa.data.clips import ClipConfig, ClipDataset, collate_clips
+from opa.evaluation.prediction import MIN_MOTION, match_objects
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="test")
+    args = ap.parse_args()
+    model = load_checkpoint(args.checkpoint)
+    if model.oracle:
+        raise SystemExit(f"{args.checkpoint}: an oracle's targets are the ground truth itself")
+    clips = ClipConfig()
+    size = clips.size
+    rows: list[tuple[bool, int, float | None, float]] = []  # moving, step, error (None: no target), true motion
+    with torch.no_grad():
+        for batch in DataLoader(ClipDataset(args.data, args.split, clips), batch_size=8, collate_fn=collate_clips):
+            gt = batch["gt"]
+            _, outs = model.losses(batch["frames"])
+            centres = (gt["boxes"][..., :2] + gt["boxes"][..., 2:]) / 2
+            for b in range(gt["boxes"].shape[0]):
+                seen = gt["visible"][b, 0] & gt["valid"][b]
+                inp = cxcywh_to_xyxy(outs[0]["boxes_in"][b].float(), size)
+                for e, o in match_objects(inp, outs[0]["valid"][b], gt["boxes"][b, 0], seen):
+                    moving = bool(gt["visible"][b, -1, o]) and float(
+                        torch.linalg.vector_norm(centres[b, -1, o] - centres[b, 0, o])) > MIN_MOTION
+                    for k, out in enumerate(outs, 1):
+                        if not bool(gt["visible"][b, k, o]):  # hidden: its box is a placeholder
+                            continue
+                        tgt, true = out["target"], centres[b, k, o]
+                        motion = float(torch.linalg.vector_norm(true - centres[b, 0, o]))
+                        err = (float(torch.linalg.vector_norm(tgt["boxes"][b, e, :2].float() * size - true))
+                               if bool(tgt["matched"][b, e]) else None)
+                        rows.append((moving, k, err, motion))
+    print(f"{args.data} ({args.split}), targets {model.cfg.targets}, association {model.cfg.association}:")
+    for moving in (True, False):
+        for k in range(1, clips.horizon + 1):
+            r = [x for x in rows if x[0] == moving and x[1] == k]
+            if not r:
+                continue
+            errs = [x[2] for x in r if x[2] is not None]
+            median = f"{statistics.median(errs):.2f}" if errs else "-"
+            print(f"  {'moving' if moving else 'static'} objects, step {k}: {len(r)} matched entities, "
+                  f"{len(r) - len(errs)} without a target, {sum(x <= 2 for x in errs)} within 2 px, "
+                  f"{sum(x > 5 for x in errs)} beyond 5 px, median error {median} px, "
+                  f"true motion {statistics.mean(x[3] for x in r):.2f} px")
+
+
+if __name__ == "__main__":
+    main()

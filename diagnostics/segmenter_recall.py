@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader
 
 from opa.checkpoint import load_checkpoint, load_segmenter_weights
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
-from opa.evaluation.prediction import MIN_MOTION, match_objects
+from opa.evaluation.prediction import match_objects, moved_objects
 
 THRESHOLDS = (0.9, 0.7, 0.5, 0.3, 0.0)
 
@@ -42,11 +42,10 @@ def main() -> None:
     with torch.no_grad():
         for batch in DataLoader(ds, batch_size=8, collate_fn=collate_clips):
             gt = batch["gt"]
-            centres = (gt["boxes"][..., :2] + gt["boxes"][..., 2:]) / 2
+            moved = moved_objects(gt, 0, last)
             for b, d in enumerate(model.segmenter.detect(batch["frames"][:, 0])):
                 seen = gt["visible"][b, 0] & gt["valid"][b]
-                moves = seen & gt["visible"][b, last] & (
-                    torch.linalg.vector_norm(centres[b, last] - centres[b, 0], dim=-1) > MIN_MOTION)
+                moves = moved[b]
                 moving += int(moves.sum())
                 total += int(seen.sum())
                 top = torch.zeros(len(d.scores), dtype=torch.bool)

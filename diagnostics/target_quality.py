@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader
 from opa.boxes import cxcywh_to_xyxy
 from opa.checkpoint import load_checkpoint
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
-from opa.evaluation.prediction import MIN_MOTION, match_objects
+from opa.evaluation.prediction import match_objects, moved_objects
 
 
 def main() -> None:
@@ -39,12 +39,12 @@ def main() -> None:
             gt = batch["gt"]
             _, outs = model.losses(batch["frames"])
             centres = (gt["boxes"][..., :2] + gt["boxes"][..., 2:]) / 2
+            moved = moved_objects(gt, 0, clips.horizon)
             for b in range(gt["boxes"].shape[0]):
                 seen = gt["visible"][b, 0] & gt["valid"][b]
                 inp = cxcywh_to_xyxy(outs[0]["boxes_in"][b].float(), size)
                 for e, o in match_objects(inp, outs[0]["valid"][b], gt["boxes"][b, 0], seen):
-                    moving = bool(gt["visible"][b, -1, o]) and float(
-                        torch.linalg.vector_norm(centres[b, -1, o] - centres[b, 0, o])) > MIN_MOTION
+                    moving = bool(moved[b, o])
                     for k, out in enumerate(outs, 1):
                         if not bool(gt["visible"][b, k, o]):  # hidden: its box is a placeholder
                             continue

@@ -29,6 +29,17 @@ def cxcywh_to_xyxy(boxes: torch.Tensor, size: int | float) -> torch.Tensor:
     return torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], -1) * size
 
 
+def box_cover(boxes: torch.Tensor, valid: torch.Tensor, size: int, margin: float = 0.0) -> torch.Tensor:
+    """(B, S, S) bool: the pixels (centres at integer coordinates) within ``margin`` px of some valid box of
+    ``boxes`` (B, N, 4, normalised cxcywh; ``valid`` (B, N) bool) in an S x S image."""
+    xyxy = cxcywh_to_xyxy(boxes.float(), size)[..., None, None]  # B, N, 4, 1, 1
+    ys = torch.arange(size, dtype=torch.float32, device=boxes.device)[None, None, :, None]
+    xs = torch.arange(size, dtype=torch.float32, device=boxes.device)[None, None, None, :]
+    inside = ((xs >= xyxy[:, :, 0] - margin) & (xs <= xyxy[:, :, 2] + margin) & (ys >= xyxy[:, :, 1] - margin)
+              & (ys <= xyxy[:, :, 3] + margin) & valid[..., None, None])
+    return inside.any(1)
+
+
 def paste(patch: torch.Tensor, boxes: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """gamma (Eq. 4): patch-space maps (M, C, P, P) into (M, C, H, W) images at normalised cxcywh boxes.
 

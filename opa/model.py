@@ -25,7 +25,7 @@ from opa import camera
 from opa.association import associate
 from opa.config import option
 from opa.data.clips import largest_visible
-from opa.boxes import crop, cxcywh_to_xyxy, paste, xyxy_to_cxcywh
+from opa.boxes import box_cover, crop, cxcywh_to_xyxy, paste, xyxy_to_cxcywh
 from opa.dynamics import Dynamics, DynamicsConfig
 from opa.generator import Generator, GeneratorConfig
 from opa.segmenter import Detections, Segmenter, SegmenterConfig, build_segmenter
@@ -265,7 +265,8 @@ class OPA(nn.Module):
 
     def train(self, mode: bool = True) -> "OPA":
         """As nn.Module's; a frozen segmenter (model.freeze_segmenter) stays in eval mode, so no pass of it
-        -- the input frame's detections, the oracle's RoIAlign patches -- moves its BatchNorm statistics."""
+        -- the input frame's detections, the oracle's RoIAlign patches -- moves its BatchNorm statistics:
+        fixed means those too, or a "frozen" segmenter would still change under training."""
         super().train(mode)
         if self.cfg.freeze_segmenter:
             self.segmenter.eval()
@@ -329,14 +330,11 @@ class OPA(nn.Module):
                ) -> tuple[Entities, dict[str, torch.Tensor]]:
         """Entities of the input frame I^t, and L_seg on its pseudo labels when ``targets`` are given."""
         seg_losses: dict[str, torch.Tensor] = {}
-        if self.cfg.freeze_segmenter:
-            # Fixed means BatchNorm's running statistics too: a train-mode pass would fold every batch of
-            # input frames into them, so a "frozen" segmenter would still change under training.
-            dets = self.segmenter.detect_targets(image)
-        elif targets is not None:
+        if targets is not None and not self.cfg.freeze_segmenter:
             dets, seg_losses = self.segmenter.detect_and_losses(image, targets)
-        else:
-            dets = self.segmenter.detect(image)
+        else:  # a frozen segmenter is in eval mode whatever the model's (OPA.train)
+            with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze_segmenter):
+                dets = self.segmenter.detect(image)
         return self._entities_of(dets), seg_losses
 
     def _entities_of(self, dets: Sequence[Detections]) -> Entities:
@@ -455,14 +453,9 @@ class OPA(nn.Module):
         """H (B, 3, 3, float32) from ``before`` to ``image`` (B, 3, S, S): the background's motion (model.camera)
         from the flow of the pixels outside every valid box of ``entities`` (2 px margin)."""
         s = self.image_size
-        ys = torch.arange(s, dtype=torch.float32)[None, None, :, None]
-        xs = torch.arange(s, dtype=torch.float32)[None, None, None, :]
         covered = torch.zeros(image.shape[0], s, s, dtype=torch.bool)
         for ent in entities:
-            xyxy = cxcywh_to_xyxy(ent.boxes.detach().float().cpu(), s)[..., None, None]  # B, N, 4, 1, 1
-            inside = ((xs >= xyxy[:, :, 0] - 2) & (xs <= xyxy[:, :, 2] + 2) & (ys >= xyxy[:, :, 1] - 2)
-                      & (ys <= xyxy[:, :, 3] + 2) & ent.valid.cpu()[..., None, None])
-            covered |= inside.any(1)
+            covered |= box_cover(ent.boxes.detach().cpu(), ent.valid.cpu(), s, margin=2)
         return camera.fit_frames(before, image, ~covered, self.cfg.camera).to(image.device)
 
     @staticmethod

@@ -149,6 +149,16 @@ def load_lpips() -> tuple[Callable[[torch.Tensor, torch.Tensor], torch.Tensor] |
 # "moves": what the sharpness ratio's regions and the moving objects' count take.
 MIN_MOTION = 0.5
 
+def moved_objects(gt: dict[str, torch.Tensor], t0: int, t: int, min_motion: float = MIN_MOTION
+                  ) -> torch.Tensor:
+    """(B, O) bool: the objects visible at clip frames ``t0`` and ``t`` whose centre moved more than
+    ``min_motion`` px between them."""
+    boxes = gt["boxes"].float()
+    centre = (boxes[..., :2] + boxes[..., 2:]) / 2
+    return (gt["visible"][:, t0] & gt["visible"][:, t] & gt["valid"]
+            & (torch.linalg.vector_norm(centre[:, t] - centre[:, t0], dim=-1) > min_motion))
+
+
 def _box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     from torchvision.ops import box_iou
 
@@ -186,17 +196,15 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     iou: list[list[float]] = [[] for _ in range(steps)]
     matched, total, entities, moving, moving_matched = 0, 0, 0, 0, 0
     t0 = context - 1
-    centres = (gt["boxes"][..., :2].float() + gt["boxes"][..., 2:].float()) / 2
+    moved = moved_objects(gt, t0, t0 + steps)
     for b in range(gt["boxes"].shape[0]):
         vis0 = gt["visible"][b, t0] & gt["valid"][b]
         inp = cxcywh_to_xyxy(outs[0]["boxes_in"][b].float(), size)
         pairs = match_objects(inp, outs[0]["valid"][b], gt["boxes"][b, t0], vis0)
         matched += len(pairs)
         total += int(vis0.sum())
-        moves = vis0 & gt["visible"][b, t0 + steps] & (
-            torch.linalg.vector_norm(centres[b, t0 + steps] - centres[b, t0], dim=-1) > MIN_MOTION)
-        moving += int(moves.sum())
-        moving_matched += sum(1 for _, o in pairs if bool(moves[o]))
+        moving += int(moved[b].sum())
+        moving_matched += sum(1 for _, o in pairs if bool(moved[b, o]))
         entities += int(outs[0]["valid"][b].sum())
         for k, out in enumerate(outs):
             t = t0 + 1 + k
@@ -228,12 +236,9 @@ def moved_regions(gt: dict[str, torch.Tensor], context: int, steps: int, size: i
     b = boxes.shape[0]
     t0 = context - 1
     region = torch.zeros(b, steps, size, size, dtype=torch.bool)
-    centre = (boxes[..., :2] + boxes[..., 2:]) / 2
     for k in range(steps):
         t = t0 + 1 + k
-        moved = (gt["visible"][:, t0] & gt["visible"][:, t] & gt["valid"]
-                 & (torch.linalg.vector_norm(centre[:, t] - centre[:, t0], dim=-1) > min_motion))
-        for i, o in torch.nonzero(moved).tolist():
+        for i, o in torch.nonzero(moved_objects(gt, t0, t, min_motion)).tolist():
             for box in (boxes[i, t0, o], boxes[i, t, o]):
                 x0, y0 = (int(v) for v in box[:2].floor().clamp(0, size).tolist())
                 x1, y1 = (int(v) for v in box[2:].ceil().clamp(0, size).tolist())
@@ -383,9 +388,7 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 for key in ("centre", "static", "iou"):
                     for k in range(steps):
                         acc[key][k].extend(errs[key][k])
-                acc["matched"] += errs["matched"]
-                acc["objects"] += errs["objects"]
-                for key in ("entities", "moving", "moving_matched"):
+                for key in ("matched", "objects", "entities", "moving", "moving_matched"):
                     acc[key] += errs[key]
             if need:
                 draw["frames"][name].extend(

@@ -57,6 +57,12 @@ class DynamicsConfig:
         "features+mask", "what D's encoder reads of a patch: the RoIAlign features and the mask (the paper), or "
         "the mask alone, so that where a block goes is read from shapes and geometry, never from its texture or "
         "lighting: a look training never saw then changes nothing D sees but the masks")
+    features: Literal["predict", "carry"] = option(
+        "predict", "the patch features f: predict = D decodes their change (the paper, p_dyn = (f, m)); carry = "
+        "each entity keeps its input frame's features and D decodes the mask's change alone. With the warp "
+        "appearance G draws an object from the frame's own pixels and the features only feed F's small "
+        "correction, while decoding 256 x 14 x 14 features is most of a dynamics-stage step's cost "
+        "(bench/train_step.py)")
     velocity: bool = option(
         False, "feed D each entity's last predicted centre motion (zero at the first step), so that it can "
         "accelerate: a block falling from rest moves 1 : 3 : 5 over three steps, and a D that sees only the box "
@@ -217,7 +223,10 @@ class Dynamics(nn.Module):
         self.to_box = nn.Linear(cfg.hidden, 4)
         nn.init.zeros_(self.to_box.weight)  # start from "nothing moves"
         nn.init.zeros_(self.to_box.bias)
-        self.decoder = PatchDecoder(cfg.latent, ch, cfg.patch_size, cfg.width, cfg.reduce)
+        if cfg.features not in ("predict", "carry"):
+            raise ValueError(f"dynamics.features must be predict or carry, got {cfg.features!r}")
+        self.decoder = PatchDecoder(cfg.latent, ch if cfg.features == "predict" else 1, cfg.patch_size, cfg.width,
+                                    cfg.reduce if cfg.features == "predict" else 0)
         # An ablation, not a config: boxes held where they are (``opa evaluate --baselines static``
         # asks whether D's motion is worth anything beyond what G does with the objects in place).
         self.hold_boxes = False
@@ -268,13 +277,14 @@ class Dynamics(nn.Module):
             wh = boxes[..., 2:]
         next_boxes = torch.cat([boxes[..., :2] + dbox[..., :2], wh], -1)
         dpatch = self.decoder(self.to_latent(h).flatten(0, 1)).view(b, n, -1, p, p)
-        next_feats = feats + dpatch[:, :, :-1]
+        next_feats = feats + dpatch[:, :, :-1] if self.cfg.features == "predict" else feats
         # The mask is updated in logit space so it stays a probability.
         logit = torch.logit(masks.clamp(1e-4, 1 - 1e-4))
         next_masks = torch.sigmoid(logit + dpatch[:, :, -1])
         if valid is not None:
             keep = valid[..., None]
             next_boxes = torch.where(keep, next_boxes, boxes)
-            next_feats = torch.where(keep[..., None, None], next_feats, feats)
+            if self.cfg.features == "predict":
+                next_feats = torch.where(keep[..., None, None], next_feats, feats)
             next_masks = torch.where(keep[..., None], next_masks, masks)
         return next_boxes, next_feats, next_masks

@@ -530,7 +530,8 @@ class OPA(nn.Module):
         p = self.cfg.dynamics.patch_size
         # Targets are data, in float32 even where D ran under bf16 autocast (precision: bf16-mixed).
         t_boxes = torch.zeros_like(pred.boxes, dtype=torch.float32)
-        t_feats = torch.zeros_like(pred.feats, dtype=torch.float32)
+        carried = self.cfg.dynamics.features == "carry"  # D predicts no features: no feature targets
+        t_feats = None if carried else torch.zeros_like(pred.feats, dtype=torch.float32)
         t_masks = torch.zeros_like(pred.masks, dtype=torch.float32)
         matched = torch.zeros_like(pred.valid)
         for i, d in enumerate(dets):
@@ -545,10 +546,12 @@ class OPA(nn.Module):
             if ok.any():
                 j = idx[ok]
                 t_boxes[i, ok] = det_boxes[j]
-                t_feats[i, ok] = d.features[j].detach().float()
+                if t_feats is not None:
+                    t_feats[i, ok] = d.features[j].detach().float()
                 t_masks[i, ok] = patch_mask(d.masks[j].detach(), p).float()
                 matched[i, ok] = True
-        return {"boxes": t_boxes, "feats": t_feats, "masks": t_masks, "matched": matched}
+        out = {"boxes": t_boxes, "masks": t_masks, "matched": matched}
+        return out if t_feats is None else {**out, "feats": t_feats}
 
     def _oracle_targets(self, real: torch.Tensor, gt: dict[str, torch.Tensor], t: int, order: torch.Tensor
                         ) -> dict[str, torch.Tensor]:
@@ -681,11 +684,11 @@ class OPA(nn.Module):
         for k in range(1, objects.boxes.shape[1] - context + 1):
             state = self.advance(state)
             tgt = targets_at(k, state)
-            b, p = _consistency(state, tgt, lc.box_loss)
+            b, p = _consistency(state, tgt, lc.box_loss, self.cfg.dynamics.features == "carry")
             box.append(b)
             patch.append(p)
             with torch.no_grad():
-                static.append(_consistency(first, tgt, lc.box_loss)[0])
+                static.append(_box_term(first.boxes, tgt, lc.box_loss))
         terms = {"L_con_box": torch.stack(box).mean(), "L_con_patch": torch.stack(patch).mean(),
                  "L_con_box_static": torch.stack(static).mean()}
         terms["L_con"] = lc.con_box * terms["L_con_box"] + lc.con_patch * terms["L_con_patch"]
@@ -755,7 +758,7 @@ class OPA(nn.Module):
             fg = ((u * (out["I_hat"] - real)) ** 2).sum() / (u.sum() * real.shape[1]).clamp(min=1.0)
             parts["L_fg"].append(fg)
             parts["L_pred"].append(F.mse_loss(out["I_hat"], real) + F.mse_loss(out["I_un"], real) + lc.alpha * fg)
-            box, patch = _consistency(pred, tgt, lc.box_loss)
+            box, patch = _consistency(pred, tgt, lc.box_loss, self.cfg.dynamics.features == "carry")
             parts["L_con_box"].append(box)
             parts["L_con_patch"].append(patch)
             parts["L_con"].append(lc.con_box * parts["L_con_box"][-1] + lc.con_patch * parts["L_con_patch"][-1])
@@ -768,18 +771,28 @@ class OPA(nn.Module):
         return terms, outs
 
 
-def _consistency(pred: Entities, tgt: dict[str, torch.Tensor], box_loss: str = "l2"
+def _consistency(pred: Entities, tgt: dict[str, torch.Tensor], box_loss: str = "l2", carried: bool = False
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """L_con's two terms (Eq. 2) over the entities with an associated target: the squared box error
     ||x_dyn - x_seg||^2 (``box_loss`` l1: the absolute error) and the masked-feature error
-    ||m_dyn f_dyn - m_seg f_seg||^2 (a mean per element)."""
+    ||m_dyn f_dyn - m_seg f_seg||^2 (a mean per element); where D ``carried`` the features unchanged
+    (dynamics.features: carry) the mask error ||m_dyn - m_seg||^2."""
     w = tgt["matched"].float()
     denom = w.sum().clamp(min=1.0)
-    diff = pred.boxes - tgt["boxes"]
+    if not carried:
+        patch_err = ((pred.masks[:, :, None] * pred.feats - tgt["masks"][:, :, None] * tgt["feats"]) ** 2
+                     ).mean(dim=(2, 3, 4))
+    else:  # features carried (dynamics.features: carry): the masks are what D predicts of the patch
+        patch_err = ((pred.masks - tgt["masks"]) ** 2).mean(dim=(2, 3))
+    return _box_term(pred.boxes, tgt, box_loss), (patch_err * w).sum() / denom
+
+
+def _box_term(boxes: torch.Tensor, tgt: dict[str, torch.Tensor], box_loss: str = "l2") -> torch.Tensor:
+    """L_con's box term alone (see :func:`_consistency`) for boxes (B, N, 4)."""
+    w = tgt["matched"].float()
+    diff = boxes - tgt["boxes"]
     box_err = (diff.abs() if box_loss == "l1" else diff ** 2).sum(-1)
-    patch_err = ((pred.masks[:, :, None] * pred.feats - tgt["masks"][:, :, None] * tgt["feats"]) ** 2
-                 ).mean(dim=(2, 3, 4))
-    return (box_err * w).sum() / denom, (patch_err * w).sum() / denom
+    return (box_err * w).sum() / w.sum().clamp(min=1.0)
 
 
 def _slots(objects: FrameObjects, t: int, order: torch.Tensor, image_size: int, patch: int, shape: int = 0

@@ -126,9 +126,17 @@ class OptimConfig:
     lr_generator: float = option(1e-3, "Adam learning rate of G (the authors: 1e-3)")
     lr_segmenter: float = option(1e-4, "Adam learning rate of the segmenter in joint training")
     decay: float = option(0.99, "learning rates multiply by this each epoch (the authors: 0.99)")
+    ema: float = option(
+        0.0, "decay of an exponential moving average of the weights, updated after every optimiser step: validation, "
+        "best.ckpt and last.ckpt hold the average (opa.training.ema), the optimiser goes on from the current "
+        "weights; 0: off (the model is the last step's weights)")
     grad_clip: float = option(
         10.0, "gradient norm clip, applied to each parameter group (D, G, segmenter) on its own: one norm over "
         "all would let the segmenter's gradients, hundreds of times D's and G's, shrink theirs; 0 turns it off")
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"optim.ema must be in [0, 1) (0: off), got {self.ema}")
 
 
 @dataclass

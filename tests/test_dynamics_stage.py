@@ -123,18 +123,24 @@ def _falling_objects(b: int = 4, t: int = 4, d: int = 3, c: int = 256, p: int = 
                         feats=feats, count=torch.full((b, t), d))
 
 
+def _dynamics_stage(model: OPA, steps: int = 150) -> dict[str, torch.Tensor]:
+    """``steps`` dynamics-stage updates of D on falling objects; the last step's loss terms."""
+    objects = _falling_objects(size=model.image_size)
+    opt = torch.optim.Adam(model.dynamics.parameters(), lr=3e-3)
+    for _ in range(steps):
+        terms = model.dynamics_losses(objects)
+        opt.zero_grad()
+        terms["L"].backward()
+        opt.step()
+    return terms
+
+
 def test_dynamics_stage_learns_motion_from_the_cache_alone():
     cfg = _cfg("model.dynamics.interaction=attention", "model.dynamics.reduce=32", "model.dynamics.width=32",
                "model.loss.con_box=100")
     torch.manual_seed(0)
     model = OPA(cfg.model, load_init=False)
-    objects = _falling_objects(size=model.image_size)
-    opt = torch.optim.Adam(model.dynamics.parameters(), lr=3e-3)
-    for _ in range(150):
-        terms = model.dynamics_losses(objects)
-        opt.zero_grad()
-        terms["L"].backward()
-        opt.step()
+    terms = _dynamics_stage(model)
     # G and the segmenter take no part: no frame is rendered.
     assert all(p.grad is None for p in [*model.generator.parameters(), *model.segmenter.parameters()])
     assert float(terms["L_con_box_static"]) > 0
@@ -246,3 +252,24 @@ def test_an_l1_box_term_holds_a_block_that_falls_in_fewer_than_half_of_the_cases
     # the absolute error's is the median: a block that falls in fewer than half of the cases is held.
     assert score("l2", 0.03) < score("l2", 0.0) and score("l2", 0.03) < score("l2", 0.09)
     assert score("l1", 0.0) < score("l1", 0.03) < score("l1", 0.09)
+
+
+def test_a_d_that_carries_the_features_still_learns_motion_and_keeps_each_entity_s_features():
+    cfg = _cfg("model.dynamics.interaction=attention", "model.dynamics.inputs=mask", "model.dynamics.features=carry",
+               "model.loss.con_box=100")
+    torch.manual_seed(0)
+    model = OPA(cfg.model, load_init=False)
+    # The decoder gives the mask's change alone: one channel, whatever the features' width.
+    assert model.dynamics.decoder.net[-1].out_channels == 1
+    terms = _dynamics_stage(model)
+    assert terms["L_con_box"].item() < 0.2 * terms["L_con_box_static"].item()
+    # The patch term compares masks alone: the targets' features (each object's own) play no part.
+    assert torch.isfinite(terms["L_con_patch"])
+    boxes, feats, masks = _entities(c=model.cfg.dynamics.feature_channels)
+    _, out_feats, out_masks = model.dynamics(boxes, feats, masks, torch.ones(2, 4, dtype=torch.bool))
+    assert torch.equal(out_feats, feats) and not torch.equal(out_masks, masks)
+
+
+def test_an_unknown_features_rule_is_refused():
+    with pytest.raises(ValueError, match="features"):
+        Dynamics(DynamicsConfig(features="guess"))

@@ -351,3 +351,20 @@ def test_fit_motion_is_fitted_at_validation_saved_said_and_reported(tiny_labels,
                        EvalConfig(clips=clips, split="train", samples=0, lpips=False), log=QUIET)
     assert run["report"]["models"]["opa"]["motion_scales"] == scales
     assert "model.fit_motion" in (tmp_path / "eval" / "metrics.md").read_text()
+
+
+def test_a_dynamics_stage_that_needs_no_features_reads_none_and_loses_nothing(tiny_labels, segmenter_run, tmp_path):
+    """D reading masks alone and carrying the features: its dynamics-stage batches leave the features out (a
+    tenth of the bytes), with the same losses to the last digit."""
+    model = _model(segmenter_run, False, "model.dynamics.inputs=mask", "model.dynamics.features=carry").train()
+    clips = ClipConfig(size=64, start=0, stride=2, context=1, horizon=2)
+    folder = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=2), log=QUIET)
+    full = next(iter(DataLoader(CachedClips(folder, "train", clips, frames=False), batch_size=3)))
+    slim = next(iter(DataLoader(CachedClips(folder, "train", clips, frames=False, features=False), batch_size=3)))
+    assert slim["feats"].shape[3] == 0 and full["feats"].shape[3] == model.cfg.dynamics.feature_channels
+    torch.manual_seed(0)
+    want = model.dynamics_losses(frame_objects(full))
+    got = model.dynamics_losses(frame_objects(slim))
+    assert float(want["L_con_box_static"]) > 0
+    for k in ("L", "L_con_box", "L_con_patch"):
+        assert torch.equal(want[k], got[k]), k

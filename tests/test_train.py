@@ -57,17 +57,30 @@ def _dyn_params(ckpt: Path) -> torch.Tensor:
     return torch.cat([v.flatten() for k, v in sorted(sd.items()) if k.startswith("model.dynamics.")])
 
 
-def test_resume_continues_exactly_as_an_uninterrupted_run(pretrained, tiny_labels, tmp_path):
+def _weights(blob: dict, key: str, prefix: str = "model.") -> torch.Tensor:
+    return torch.cat([v.flatten().float() for k, v in sorted(blob[key].items()) if k.startswith(prefix)])
+
+
+def test_resume_continues_exactly_as_an_uninterrupted_run_and_hands_on_the_averaged_weights(
+        pretrained, tiny_labels, tmp_path):
     seg = pretrained / "pretrain-seg" / "segmenter.pt"
     quiet = lambda m: None  # noqa: E731
-    train(tiny_labels, tmp_path / "whole", _cfg("max_epochs=2"), segmenter=seg, log=quiet)
-    train(tiny_labels, tmp_path / "split", _cfg("max_epochs=1"), segmenter=seg, log=quiet)
-    train(tiny_labels, tmp_path / "split", _cfg("max_epochs=2"), segmenter=seg, resume=True, log=quiet)
-    whole = _dyn_params(tmp_path / "whole" / "checkpoints" / "last.ckpt")
-    split = _dyn_params(tmp_path / "split" / "checkpoints" / "last.ckpt")
-    assert torch.allclose(whole, split, atol=1e-6)
+    train(tiny_labels, tmp_path / "whole", _cfg("max_epochs=2", "optim.ema=0.5"), segmenter=seg, log=quiet)
+    train(tiny_labels, tmp_path / "split", _cfg("max_epochs=1", "optim.ema=0.5"), segmenter=seg, log=quiet)
+    train(tiny_labels, tmp_path / "split", _cfg("max_epochs=2", "optim.ema=0.5"), segmenter=seg, resume=True,
+          log=quiet)
+    whole, split = (torch.load(tmp_path / run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+                    for run in ("whole", "split"))
+    # Both the averaged weights and the optimiser's own go on from the checkpoint as if never interrupted.
+    for key in ("state_dict", "current_model_state"):
+        assert torch.allclose(_weights(whole, key), _weights(split, key), atol=1e-6), key
+    assert whole["ema"]["averaged"] == whole["global_step"]
+    # What evaluation loads ("state_dict") is the average, not the last step's weights.
+    average = _weights(whole, "state_dict", "model.dynamics.")
+    assert not torch.allclose(average, _weights(whole, "current_model_state", "model.dynamics."))
+    assert torch.allclose(_dyn_params(tmp_path / "whole" / "checkpoints" / "last.ckpt"), average)
     first = _dyn_params(pretrained / "checkpoints" / "last.ckpt")
-    assert not torch.allclose(first, whole)  # a second epoch did change the weights
+    assert not torch.allclose(first, average)  # a second epoch did change the weights
 
 
 def test_nan_loss_stops_naming_the_term_and_keeps_the_checkpoint(pretrained, tiny_labels, tmp_path, monkeypatch):

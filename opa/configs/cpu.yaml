@@ -1,7 +1,7 @@
 # OPA on a 2-core CPU in about 15 minutes of training (plus the segmenter's pre-training
 # when no --segmenter is given). 112 px, ResNet-18-FPN from random init.
-# Staged: the segmenter's outputs on every 2nd frame are cached, D and G take thousands of
-# cheap steps on them (70% of the wall time, the caching included), then joint training.
+# Staged: the segmenter's outputs on every 2nd frame are cached and D and G take their steps on them
+# (the segmenter held fixed, so no joint stage: see staged.share).
 schedule: staged
 # auto: bfloat16 autocast where the CPU has bfloat16 units (AMX, AVX512-BF16), float32 where it has not.
 # With AMX stage-1 and joint steps are both about 2 x faster (bench/train_step.py: 1.14 -> 0.58 s and
@@ -18,7 +18,11 @@ precision: auto
 # the features, its motion did not carry over to the unseen look, 2.1 x holding still's centre error).
 # With the CPU segmenter heads (quickstart AP50 0.520) that relational D gave OPA 0.951 / 0.876 x copy-last own /
 # unseen over two seeds against this default's 0.971 / 0.909: within the seeds' spread (0.04-0.08), so unchanged.
-staged: {share: 0.7, epoch_steps: 50, cache: {bf16: auto, max_share: 0.25}}
+# share 1.0: with the segmenter frozen (model.freeze_segmenter below) a joint step sees exactly what the cache holds,
+# at 4 x a cached step's cost, so every step after caching is a cached one. Same data, segmenter and 7 minutes,
+# two seeds (docs/results.md, seventh session): OPA 347 -> 370 steps, MSE / copy-last 0.910 -> 0.889 own test and
+# 0.842 -> 0.845 unseen look. configs/paper.yaml keeps the joint stage (its segmenter trains).
+staged: {share: 1.0, epoch_steps: 50, cache: {bf16: auto, max_share: 0.25}}
 model:
   # The one pre-training trains (configs/pretrain-seg-cpu.yaml includes the same file).
   segmenter: {include: segmenter-cpu.yaml}
@@ -67,7 +71,11 @@ simvp: {spatial: 16, temporal: 64, spatial_layers: 4, translator_layers: 3, kern
 # phase to fix a start at (docs/results.md, "Training on the paper's clip").
 clips: {size: 112, starts: random, stride: 2, context: 1, horizon: 3}
 val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
-optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99}
+# ema 0.98: the model a run hands on (validation, best.ckpt, last.ckpt) is the moving average of its weights over
+# about the last 50 steps (fewer in a run's first few hundred: opa/training/ema.py). Without it the validation MSE wandered 0.0068-0.0092 between epochs and the test score of
+# the last weights 0.83-0.99 x copy-last by seed; with it, on the same data, segmenter and 7 minutes (share 1.0 as
+# above), OPA's two seeds 0.877 / 0.879 own test and 0.821 / 0.807 unseen look (without: 0.917 / 0.861, 0.865 / 0.825).
+optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99, ema: 0.98}
 # Without --segmenter, the segmenter is pre-trained first with configs/pretrain-seg-cpu.yaml's settings
 # (read from that file: one copy of them).
 pretrain: {include: pretrain-seg-cpu.yaml}

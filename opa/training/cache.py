@@ -234,10 +234,13 @@ class CachedClips(Dataset):
 
     Starts and clip frames follow ``cfg`` as :class:`opa.data.clips.ClipDataset`'s do, restricted to
     the cached frames; random starts are drawn from (seed, epoch, index) in the same way.
-    ``frames=False`` leaves the frames out (the dynamics stage reads only the objects).
+    ``frames=False`` leaves the frames out (the dynamics stage reads only the objects), ``features=False``
+    the patch features (a D that reads masks alone and carries the features: they are then (T, D, 0, P, P),
+    and a batch reads a tenth of the bytes).
     """
 
-    def __init__(self, folder: str | Path, split: str, cfg: ClipConfig, seed: int = 0, frames: bool = True):
+    def __init__(self, folder: str | Path, split: str, cfg: ClipConfig, seed: int = 0, frames: bool = True,
+                 features: bool = True):
         folder = Path(folder)
         index = read_json(folder / "index.json")
         done = len(index["videos"]) if index.get("complete") else index.get("videos_done", 0)
@@ -248,8 +251,10 @@ class CachedClips(Dataset):
             raise ValueError(f"clips with start {cfg.start} and stride {cfg.stride} need frames the cache "
                              f"skips (it holds every {every}th frame); set staged.cache.every to a divisor")
         self.cfg, self.seed, self.epoch = cfg, seed, 0
+        skipped = {name for name, kept in (("frames", frames), ("feats", features)) if not kept}
         self.arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS
-                       if frames or name != "frames"}
+                       if name not in skipped}
+        self.patch = int(index["patch"])
         self.items: list[tuple[str, dict[int, int], list[int]]] = []
         # In the dataset's (name) order, as ClipDataset lists them, whatever order they were cached in.
         for v in sorted(index["videos"][:done], key=lambda v: v["name"]):
@@ -274,8 +279,10 @@ class CachedClips(Dataset):
         start = draw_start(starts, self.seed, self.epoch, i)
         rows = [frame_rows[f] for f in clip_indices(start, self.cfg)]
         a = {k: torch.from_numpy(np.ascontiguousarray(v[rows])) for k, v in self.arrays.items()}
+        feats = a["feats"] if "feats" in a else torch.zeros(*a["scores"].shape, 0, self.patch, self.patch,
+                                                             dtype=torch.float16)
         item = {"video": name, "indices": torch.tensor(clip_indices(start, self.cfg)), "boxes": a["boxes"],
-                "scores": a["scores"], "count": a["count"].long(), "masks": a["masks"], "feats": a["feats"]}
+                "scores": a["scores"], "count": a["count"].long(), "masks": a["masks"], "feats": feats}
         if "frames" in a:
             item["frames"] = a["frames"].permute(0, 3, 1, 2).float().div_(255.0)
         return item

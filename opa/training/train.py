@@ -30,6 +30,7 @@ from opa.run_config import (METHODS, OptimConfig, PretrainSegConfig, StagedConfi
                             build_model, uses_ground_truth, uses_segmenter, with_machine_precision)
 from opa.training.cache import CachedClips, build_cache, frame_objects
 from opa.training.checkpoint_io import AtomicCheckpointIO
+from opa.training.ema import WeightEMA
 from opa.training.lightning_log import lightning_log
 from opa.training.pretrain_seg import label_file, pretrain_segmenter, warn_without_masks
 from opa.viz import grid, to_uint8
@@ -444,9 +445,10 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
                        generator=torch.Generator().manual_seed(cfg.seed)),
             DataLoader(cached_val, batch_size=batch, num_workers=cfg.num_workers) if len(cached_val) else None)
         if cfg.staged.dynamics_share > 0:
-            # Only the objects: D's stage renders no frame, so none is read.
+            # Only the objects: D's stage renders no frame, so none is read; nor features D neither reads nor changes.
+            dc = cfg.model.dynamics
             dyn = CachedClips(cache, "train", replace(cfg.clips, horizon=cfg.staged.dynamics_horizon),
-                              seed=cfg.seed, frames=False)
+                              seed=cfg.seed, frames=False, features=not (dc.inputs == "mask" and dc.features == "carry"))
             if len(dyn) == 0:
                 raise ValueError(f"{cache}: no cached training clips of horizon {cfg.staged.dynamics_horizon} "
                                  f"for the dynamics stage; lower staged.dynamics_horizon")
@@ -472,6 +474,8 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         callbacks.append(L.pytorch.callbacks.ModelCheckpoint(
             dirpath=out / "checkpoints", filename="best", monitor="val/mse", mode="min", save_top_k=1,
             every_n_epochs=1, auto_insert_metric_name=False, enable_version_counter=False))
+    if cfg.optim.ema > 0:
+        callbacks.append(WeightEMA(cfg.optim.ema))
     # A new log version per (resumed) session: Lightning clears a version it reopens.
     loggers = [L.pytorch.loggers.CSVLogger(out, name="logs")]
     try:

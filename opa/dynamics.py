@@ -75,6 +75,11 @@ class DynamicsConfig:
     context_scale: float = option(2.5, "context: masks: the context box's side over the entity box's")
     context_latent: int = option(16, "context: masks: the size of the context's code")
 
+    @property
+    def reads_features(self) -> bool:
+        """Whether D reads or changes the patch features at all (not when it reads masks and carries them)."""
+        return self.inputs != "mask" or self.features != "carry"
+
 
 def surroundings(boxes: torch.Tensor, masks: torch.Tensor, weights: torch.Tensor, scale: float, patch: int,
                  canvas: int = 56) -> torch.Tensor:

@@ -312,6 +312,11 @@ class OPA(nn.Module):
         return self.motion_scales(steps) or None
 
     @property
+    def _carried(self) -> bool:
+        """D keeps the input features (dynamics.features: carry): L_con's patch term compares masks."""
+        return self.cfg.dynamics.features == "carry"
+
+    @property
     def image_size(self) -> int:
         return self.cfg.segmenter.image_size
 
@@ -530,8 +535,8 @@ class OPA(nn.Module):
         p = self.cfg.dynamics.patch_size
         # Targets are data, in float32 even where D ran under bf16 autocast (precision: bf16-mixed).
         t_boxes = torch.zeros_like(pred.boxes, dtype=torch.float32)
-        carried = self.cfg.dynamics.features == "carry"  # D predicts no features: no feature targets
-        t_feats = None if carried else torch.zeros_like(pred.feats, dtype=torch.float32)
+        # D predicts no features: no feature targets
+        t_feats = None if self._carried else torch.zeros_like(pred.feats, dtype=torch.float32)
         t_masks = torch.zeros_like(pred.masks, dtype=torch.float32)
         matched = torch.zeros_like(pred.valid)
         for i, d in enumerate(dets):
@@ -684,7 +689,7 @@ class OPA(nn.Module):
         for k in range(1, objects.boxes.shape[1] - context + 1):
             state = self.advance(state)
             tgt = targets_at(k, state)
-            b, p = _consistency(state, tgt, lc.box_loss, self.cfg.dynamics.features == "carry")
+            b, p = _consistency(state, tgt, lc.box_loss, self._carried)
             box.append(b)
             patch.append(p)
             with torch.no_grad():
@@ -758,7 +763,7 @@ class OPA(nn.Module):
             fg = ((u * (out["I_hat"] - real)) ** 2).sum() / (u.sum() * real.shape[1]).clamp(min=1.0)
             parts["L_fg"].append(fg)
             parts["L_pred"].append(F.mse_loss(out["I_hat"], real) + F.mse_loss(out["I_un"], real) + lc.alpha * fg)
-            box, patch = _consistency(pred, tgt, lc.box_loss, self.cfg.dynamics.features == "carry")
+            box, patch = _consistency(pred, tgt, lc.box_loss, self._carried)
             parts["L_con_box"].append(box)
             parts["L_con_patch"].append(patch)
             parts["L_con"].append(lc.con_box * parts["L_con_box"][-1] + lc.con_patch * parts["L_con_patch"][-1])

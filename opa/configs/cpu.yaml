@@ -72,9 +72,10 @@ simvp: {spatial: 16, temporal: 64, spatial_layers: 4, translator_layers: 3, kern
 clips: {size: 112, starts: random, stride: 2, context: 1, horizon: 3}
 val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
 # ema 0.98: the model a run hands on (validation, best.ckpt, last.ckpt) is the moving average of its weights over
-# about the last 50 steps (fewer in a run's first few hundred: opa/training/ema.py). Without it the validation MSE wandered 0.0068-0.0092 between epochs and the test score of
-# the last weights 0.83-0.99 x copy-last by seed; with it, on the same data, segmenter and 7 minutes (share 1.0 as
-# above), OPA's two seeds 0.877 / 0.879 own test and 0.821 / 0.807 unseen look (without: 0.917 / 0.861, 0.865 / 0.825).
+# about the last 50 steps (fewer in a run's first few hundred: opa/training/ema.py). Without it the validation MSE
+# wandered 0.0068-0.0092 between epochs and the test score of the last weights 0.83-0.99 x copy-last by seed; with
+# it, on the same data, segmenter and 7 minutes (share 1.0 as above), OPA's two seeds 0.877 / 0.879 own test and
+# 0.821 / 0.807 unseen look (without: 0.917 / 0.861, 0.865 / 0.825).
 optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99, ema: 0.98}
 # Without --segmenter, the segmenter is pre-trained first with configs/pretrain-seg-cpu.yaml's settings
 # (read from that file: one copy of them).

@@ -40,23 +40,28 @@ class WeightEMA(L.Callback):
             raise ValueError(f"optim.ema must be in (0, 1) (or 0: off), got {decay}")
         self.decay = decay
         self.names: list[str] = []
+        self.params: list[torch.Tensor] = []  # the model's own, in the order of ``names``
         self.average: list[torch.Tensor] = []
         self.averaged = 0  # updates so far
         self._swapped = False
 
-    def _params(self, pl_module: L.LightningModule) -> list[torch.Tensor]:
-        named = dict(pl_module.model.named_parameters())
-        return [named[n] for n in self.names]
-
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         if stage == "fit" and not self.names:
-            named = [(n, p) for n, p in pl_module.model.named_parameters() if p.requires_grad]
-            self.names = [n for n, _ in named]
-            self.average = [p.detach().clone() for _, p in named]
+            self.names = [n for n, p in pl_module.model.named_parameters() if p.requires_grad]
+
+    def _bind(self, pl_module: L.LightningModule) -> None:
+        """The parameters as they are once the model is on its device (the average lives beside them)."""
+        named = dict(pl_module.model.named_parameters())
+        self.params = [named[n] for n in self.names]
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._bind(pl_module)
+        if not self.average:  # a fresh run; a resumed one has its average from the checkpoint
+            self.average = [p.detach().clone() for p in self.params]
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        current = [p.detach() for p in self._params(pl_module)]
+        current = [p.detach() for p in self.params]
         with torch.no_grad():
             if self.averaged == 0:
                 torch._foreach_copy_(self.average, current)
@@ -66,7 +71,7 @@ class WeightEMA(L.Callback):
 
     def _swap(self, pl_module: L.LightningModule) -> None:
         with torch.no_grad():
-            for avg, cur in zip(self.average, self._params(pl_module)):
+            for avg, cur in zip(self.average, self.params):
                 tmp = avg.clone()
                 avg.copy_(cur)
                 cur.copy_(tmp)
@@ -95,10 +100,9 @@ class WeightEMA(L.Callback):
         if "current_model_state" not in checkpoint or not self.names:
             return  # a checkpoint written without averaging: the average starts from its weights
         saved = checkpoint["state_dict"]
-        with torch.no_grad():
-            for n, avg in zip(self.names, self.average):
-                if PREFIX + n in saved:
-                    avg.copy_(saved[PREFIX + n])
+        self._bind(pl_module)
+        self.average = [saved[PREFIX + n].to(p.device, p.dtype).clone() if PREFIX + n in saved else p.detach().clone()
+                        for n, p in zip(self.names, self.params)]
         self.averaged = int(checkpoint.get("ema", {}).get("averaged", 1))
         pl_module.load_state_dict(checkpoint["current_model_state"])
 
@@ -106,4 +110,4 @@ class WeightEMA(L.Callback):
         # The model a finished run leaves in memory is the one its checkpoints hold.
         if self.averaged:
             with torch.no_grad():
-                torch._foreach_copy_(self._params(pl_module), self.average)
+                torch._foreach_copy_(self.params, self.average)

@@ -446,9 +446,8 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
             DataLoader(cached_val, batch_size=batch, num_workers=cfg.num_workers) if len(cached_val) else None)
         if cfg.staged.dynamics_share > 0:
             # Only the objects: D's stage renders no frame, so none is read; nor features D neither reads nor changes.
-            dc = cfg.model.dynamics
             dyn = CachedClips(cache, "train", replace(cfg.clips, horizon=cfg.staged.dynamics_horizon),
-                              seed=cfg.seed, frames=False, features=not (dc.inputs == "mask" and dc.features == "carry"))
+                              seed=cfg.seed, frames=False, features=cfg.model.dynamics.reads_features)
             if len(dyn) == 0:
                 raise ValueError(f"{cache}: no cached training clips of horizon {cfg.staged.dynamics_horizon} "
                                  f"for the dynamics stage; lower staged.dynamics_horizon")

@@ -58,7 +58,7 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
     from opa import config as config_lib
     from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco
     from opa.evaluation import segmentation
-    from opa.training.pretrain_seg import PretrainSegConfig, SegmenterModule, _detect_fn, label_file, with_machine_precision
+    from opa.training.pretrain_seg import PretrainSegConfig, SegmenterModule, detect_fn, label_file, with_machine_precision
 
     cfg = with_machine_precision(config_lib.load(PretrainSegConfig, config, config_lib.parse_overrides(overrides)))
     torch.manual_seed(cfg.seed)
@@ -114,7 +114,7 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
     segmentation.coco_ap = timed_ap
     seg.eval()
     t1 = time.perf_counter()
-    segmentation.evaluate_detector(_detect_fn(seg, cfg.precision), data, gt, size, progress=False)
+    segmentation.evaluate_detector(detect_fn(seg, cfg.precision), data, gt, size, progress=False)
     timing["detect"] = time.perf_counter() - t1 - timing["score"]
     segmentation.coco_ap = real_coco_ap
     print(f"AP evaluation ({cfg.eval_split}, {len(gt['images'])} frames, {len(gt['annotations'])} objects, "

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, replace
 from typing import Callable, Literal, TypeVar
 
 from opa.config import option
+from opa.data.augment import AugmentConfig
 from opa.data.clips import ClipConfig
 from opa.model import OPA, ModelConfig
 from opa.nofactor import NoFactor, NoFactorConfig
@@ -89,6 +90,8 @@ class PretrainSegConfig(RunConfig):
     rounds: int = option(1, "training rounds: 1 is the paper (motion labels only); each further round adds the "
                             "last round's confident detections that no motion mask covers (self_train.*)")
     self_train: SelfTrainConfig = field(default_factory=SelfTrainConfig)
+    # Beyond the paper: mirrored and colour-jittered training frames (opa.data.augment); all 0 (off) by default.
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
     steps: int = option(1500, "optimisation steps (the authors: 3000 at batch 2)")
     max_minutes: float | None = option(
         None, "wall-time budget of the training steps, all rounds together (shared in proportion to each round's "

@@ -342,3 +342,14 @@ def test_cli_train_model_flag_picks_the_baseline(tiny_labels, tmp_path):
                  "max_steps=1"]) == 0
     assert json.loads((out / "run.json").read_text())["method"] == "nofactor"
     assert load_checkpoint(out / "checkpoints" / "last.ckpt").method == "nofactor"
+
+
+def test_how_far_d_moves_what_is_not_an_object_is_reported(runs, tiny_labels, tmp_path):
+    # A false entity (one that matches no object) is drawn wherever D puts it: the report says how far that is.
+    rep = evaluate_run(tiny_labels, runs / "opa", ["static"], tmp_path, _eval_cfg(), log=QUIET)["report"]
+    opa, held = rep["models"]["opa"]["objects"], rep["models"]["static"]["objects"]
+    assert opa["false_entities"] == held["false_entities"] > 0
+    moves = [s["mean"] for s in opa["false_entity_move_px"]]
+    assert len(moves) == CLIPS.horizon and all(m > 0 for m in moves)
+    assert all(s["mean"] == 0 and s["n"] == opa["false_entities"] for s in held["false_entity_move_px"])
+    assert "the false entities' centres moved" in (tmp_path / "metrics.md").read_text()

@@ -128,3 +128,17 @@ def test_a_time_budget_ends_each_round_at_its_share_instead_of_its_steps(tiny_la
     assert all(1 <= s < 1000 for s in taken), taken
     assert sum("min were spent at step" in m for m in messages) == 2
     assert (out / "segmenter.pt").read_bytes() == (out / "round2" / "segmenter.pt").read_bytes()
+
+
+def test_augmented_pre_training_trains_on_the_augmented_frames_and_repeats(tiny_labels, tmp_path):
+    from opa.data.augment import AugmentConfig
+
+    def weights(name, **kw):
+        pretrain_segmenter(tiny_labels, tmp_path / name, _cfg(steps=2, viz=0, eval_every=100, **kw), log=lambda m: None)
+        return torch.load(tmp_path / name / "segmenter.pt", weights_only=False)["state_dict"]
+
+    aug = AugmentConfig(flip=1.0, brightness=0.4, hue=0.1)
+    plain, once, again = weights("plain"), weights("aug", augment=aug), weights("aug2", augment=aug)
+    assert all(torch.equal(once[k], again[k]) for k in once)
+    assert any(not torch.equal(plain[k], once[k]) for k in plain if plain[k].is_floating_point())
+    assert config_lib.load(PretrainSegConfig, tmp_path / "aug" / "config.yaml").augment == aug

@@ -6,6 +6,9 @@
 # (bench/segmenter.py --data DATA; RoIAlign's backward was the largest part of a step). precision auto:
 # bf16 only where the CPU has bfloat16 units (AMX, AVX512-BF16); without them it is slower than float32.
 segmenter: {include: segmenter-cpu.yaml}
+# No augmentation (augment.*: off): on the quickstart's data and budget (about 330 steps, float32) mirroring and
+# colour jitter (flip 0.5, brightness / contrast / saturation 0.4, hue 0.1) took mask AP50 0.498 -> 0.403 on the
+# own test split and 0.215 -> 0.221 on the unseen look (docs/results.md, eighth session).
 precision: auto
 steps: 600
 batch_size: 4

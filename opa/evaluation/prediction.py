@@ -187,6 +187,8 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     at the input frame: what D's motion has to beat. ``moving`` counts the objects whose centre
     has moved more than MIN_MOTION px by the last step, ``moving_matched`` those of them an
     entity matched: an object no entity found is copied, however well D moves the others.
+    ``false_moves`` holds, per step, how far (pixels) each false entity's centre -- an entity that matched no
+    object (background, a part, a shadow) -- moved from its input box: it is drawn where D puts it.
     """
     from opa.boxes import cxcywh_to_xyxy
 
@@ -194,6 +196,7 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     centre: list[list[float]] = [[] for _ in range(steps)]
     static: list[list[float]] = [[] for _ in range(steps)]
     iou: list[list[float]] = [[] for _ in range(steps)]
+    false_moves: list[list[float]] = [[] for _ in range(steps)]
     matched, total, entities, moving, moving_matched = 0, 0, 0, 0, 0
     t0 = context - 1
     moved = moved_objects(gt, t0, t0 + steps)
@@ -206,8 +209,13 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
         moving += int(moved[b].sum())
         moving_matched += sum(1 for _, o in pairs if bool(moved[b, o]))
         entities += int(outs[0]["valid"][b].sum())
+        paired = {e for e, _ in pairs}
+        false = [e for e in torch.nonzero(outs[0]["valid"][b]).flatten().tolist() if e not in paired]
         for k, out in enumerate(outs):
             t = t0 + 1 + k
+            for e in false:  # how far D moves what is not an object: every pixel of it is drawn where it goes
+                shift = (out["boxes"][b, e, :2].float() - outs[0]["boxes_in"][b, e, :2].float()) * size
+                false_moves[k].append(float(torch.linalg.vector_norm(shift)))
             for e, o in pairs:
                 if not bool(gt["visible"][b, t, o]):
                     continue
@@ -222,8 +230,8 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
                     g = gt["masks"][b, t, o].bool()
                     union = (m | g).sum()
                     iou[k].append(float((m & g).sum() / union) if union > 0 else 0.0)
-    return {"centre": centre, "static": static, "iou": iou, "matched": [matched], "objects": [total],
-            "entities": [entities], "moving": [moving], "moving_matched": [moving_matched]}
+    return {"centre": centre, "static": static, "iou": iou, "false_moves": false_moves, "matched": [matched],
+            "objects": [total], "entities": [entities], "moving": [moving], "moving_matched": [moving_matched]}
 
 
 # ---- sharpness ----------------------------------------------------------------------------
@@ -383,9 +391,10 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 errs = object_errors(outs, gt, clips.context, frames.shape[-1])
                 acc = objects.setdefault(name, {"centre": [[] for _ in range(steps)],
                                                 "static": [[] for _ in range(steps)],
-                                                "iou": [[] for _ in range(steps)], "matched": [], "objects": [],
-                                                "entities": [], "moving": [], "moving_matched": []})
-                for key in ("centre", "static", "iou"):
+                                                "iou": [[] for _ in range(steps)],
+                                                "false_moves": [[] for _ in range(steps)], "matched": [],
+                                                "objects": [], "entities": [], "moving": [], "moving_matched": []})
+                for key in ("centre", "static", "iou", "false_moves"):
                     for k in range(steps):
                         acc[key][k].extend(errs[key][k])
                 for key in ("matched", "objects", "entities", "moving", "moving_matched"):
@@ -430,6 +439,8 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 "centre_error_px": [_list_summary(c) for c in o["centre"]],
                 "motion": motion_summary(o["centre"], o["static"]),
                 "mask_iou": [_list_summary(c) for c in o["iou"]],
+                # How far D moved the false entities' centres from their input boxes (pixels), per step.
+                "false_entity_move_px": [_list_summary(c) for c in o["false_moves"]],
             }
         steps_copied = getattr(models[name], "fallback_steps", lambda: [])()
         if steps_copied:  # model.fallback: never silent
@@ -539,4 +550,7 @@ def format_table(report: dict[str, Any], markdown: bool = True) -> str:
                          f"mask IoU {iou}")
             if "motion" in o:
                 lines.append("  " + motion_line(o["motion"]))
+            if o.get("false_entities") and "false_entity_move_px" in o:
+                moves = ", ".join(fmt(s["mean"], 2) for s in o["false_entity_move_px"])
+                lines.append(f"  the false entities' centres moved {moves} px from their input boxes (mean per step)")
     return "\n".join(lines)

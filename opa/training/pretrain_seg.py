@@ -23,9 +23,10 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset
 
 from opa import config as config_lib
+from opa.data.augment import Augmented
 from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco, load_image
 from opa.data.store import Store
 from opa.evaluation.segmentation import binary_masks, evaluate_detector, format_ap, mean_ap
@@ -109,7 +110,7 @@ class APCurve(L.Callback):
             return
         seconds = self.spent + time.perf_counter() - self.t0
         t1 = time.perf_counter()
-        ev = evaluate_detector(_detect_fn(module.segmenter, self.precision), self.root, self.gt, self.size,
+        ev = evaluate_detector(detect_fn(module.segmenter, self.precision), self.root, self.gt, self.size,
                                progress=False)
         module.segmenter.train()
         self.points.append({"step": step, "seconds": round(seconds, 1),
@@ -155,7 +156,7 @@ def _viz_images(gt: dict[str, Any], n: int, seed: int) -> list[dict[str, Any]]:
     return [gt["images"][i] for i in idx]
 
 
-def _detect_fn(segmenter: Segmenter, precision: str = "32-true"):
+def detect_fn(segmenter: Segmenter, precision: str = "32-true"):
     """detect() for COCO AP: scores down to 0.05 as COCO evaluations customarily keep.
 
     OPA itself uses the authors' fallback (0.7 first), which would leave AP only
@@ -186,7 +187,9 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
 
     size = cfg.segmenter.image_size
     videos = _train_videos(root, cfg.train_videos)
-    train = CocoInstances(root, labels, size, videos=videos, skip_empty=cfg.skip_empty)
+    train: Dataset = CocoInstances(root, labels, size, videos=videos, skip_empty=cfg.skip_empty)
+    if cfg.augment.active:
+        train = Augmented(train, cfg.augment)
     val_path = label_file(root, "val")
     val = CocoInstances(root, val_path, size) if val_path.is_file() else None
     if len(train) == 0:
@@ -210,7 +213,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     before_path = out / "eval_before.json"
     if gt is not None and not before_path.is_file():
         log(f"scoring the untrained segmenter on {len(gt['images'])} {cfg.eval_split} frames")
-        report["before"] = evaluate_detector(_detect_fn(module.segmenter, cfg.precision), root, gt, size)
+        report["before"] = evaluate_detector(detect_fn(module.segmenter, cfg.precision), root, gt, size)
         atomic_write_json(before_path, report["before"])
     elif gt is not None:
         report["before"] = read_json(before_path)
@@ -219,7 +222,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     if viz_images and not all(p.is_file() for p in before_files):
         with torch.no_grad():
             imgs = torch.stack([load_image(root, im["file_name"], size) for im in viz_images])
-            for p, pic in zip(before_files, _draw_detections(root, viz_images, size, _detect_fn(module.segmenter, cfg.precision)(imgs))):
+            for p, pic in zip(before_files, _draw_detections(root, viz_images, size, detect_fn(module.segmenter, cfg.precision)(imgs))):
                 write_image(p, pic)
 
     checkpoint = L.pytorch.callbacks.ModelCheckpoint(
@@ -254,7 +257,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     atomic_torch_save({"config": config_lib.to_dict(cfg.segmenter), "state_dict": seg.state_dict()},
                       out / "segmenter.pt")
     if gt is not None:
-        report["after"] = evaluate_detector(_detect_fn(seg, cfg.precision), root, gt, size)
+        report["after"] = evaluate_detector(detect_fn(seg, cfg.precision), root, gt, size)
         atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, **report})
         log(format_ap(report["before"], f"before training ({cfg.eval_split}, {report['before']['images']} frames)"))
         log(format_ap(report["after"], f"after training ({cfg.eval_split})"))
@@ -263,7 +266,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     if viz_images:
         with torch.no_grad():
             imgs = torch.stack([load_image(root, im["file_name"], size) for im in viz_images])
-            after_pics = _draw_detections(root, viz_images, size, _detect_fn(seg, cfg.precision)(imgs))
+            after_pics = _draw_detections(root, viz_images, size, detect_fn(seg, cfg.precision)(imgs))
         items = []
         for k, (im, after) in enumerate(zip(viz_images, after_pics)):
             write_image(out / "viz" / f"detections_{k:02d}.png", grid([[read_image(before_files[k]), after]]))
@@ -341,7 +344,7 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
         if r < cfg.rounds:
             seg = _load_weights(build_segmenter(cfg.segmenter), init)
             labels = out / f"round{r + 1}" / "labels_train.json"
-            info = write_self_labels(labels, root, base, _detect_fn(seg, cfg.precision), cfg.segmenter.image_size,
+            info = write_self_labels(labels, root, base, detect_fn(seg, cfg.precision), cfg.segmenter.image_size,
                                      cfg.self_train, r, log)
     atomic_write_bytes(out / "segmenter.pt", init.read_bytes())
     first = read_json(out / "round1" / "eval_before.json") if (out / "round1" / "eval_before.json").is_file() else None

@@ -16,8 +16,10 @@ precision: auto
 # teaches the oracle's D motion (centre error 0.27-0.45 x holding still's against 0.83): docs/results.md,
 # which gives the overrides that turn it and the relational D on (with model.dynamics.inputs=mask: reading
 # the features, its motion did not carry over to the unseen look, 2.1 x holding still's centre error).
-# With the CPU segmenter heads (quickstart AP50 0.520) that relational D gave OPA 0.951 / 0.876 x copy-last own /
-# unseen over two seeds against this default's 0.971 / 0.909: within the seeds' spread (0.04-0.08), so unchanged.
+# With the CPU segmenter heads (quickstart AP50 0.520), share 1.0 and ema 0.98 below, that relational D reading masks
+# and carrying the features (model.dynamics.features=carry) gives OPA 0.808 / 0.862 x copy-last own test / unseen
+# look over two seeds against this default's 0.878 / 0.814 (docs/results.md, eighth session): better on the look it
+# trained on, worse on the one it never saw, which is what counts; so unchanged.
 # share 1.0: with the segmenter frozen (model.freeze_segmenter below) a joint step sees exactly what the cache holds,
 # at 4 x a cached step's cost, so every step after caching is a cached one. Same data, segmenter and 7 minutes,
 # two seeds (docs/results.md, seventh session): OPA 347 -> 370 steps, MSE / copy-last 0.910 -> 0.889 own test and

@@ -13,11 +13,9 @@ import argparse
 
 import torch
 
-from opa import config as config_lib
-from opa.checkpoint import read_torch_file
+from opa.checkpoint import load_segmenter
 from opa.data.coco import ground_truth_coco
 from opa.evaluation.segmentation import evaluate_detector, format_ap
-from opa.segmenter import SegmenterConfig, build_segmenter
 from opa.training.pretrain_seg import detect_fn
 
 
@@ -28,14 +26,11 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     ap.add_argument("--every", type=int, default=2, help="score every k-th frame")
     args = ap.parse_args()
-    blob = read_torch_file(args.segmenter, "a segmenter (opa pretrain-seg's segmenter.pt)")
-    cfg = config_lib.load(SegmenterConfig, overrides=blob["config"])
-    seg = build_segmenter(cfg, load_weights=False)
-    seg.load_state_dict(blob["state_dict"])
+    seg = load_segmenter(args.segmenter)
     torch.set_grad_enabled(False)
     for root in args.data:
         gt = ground_truth_coco(root, args.split, every=args.every)
-        report = evaluate_detector(detect_fn(seg), root, gt, cfg.image_size, progress=False)
+        report = evaluate_detector(detect_fn(seg), root, gt, seg.cfg.image_size, progress=False)
         print(format_ap(report, f"{args.segmenter} on {root} ({args.split}, {report['images']} frames)"))
 
 

@@ -21,6 +21,7 @@ import torch
 from opa import config as config_lib
 from opa.io import atomic_torch_save
 from opa.run_config import TrainConfig, build_model
+from opa.segmenter import SegmenterConfig, build_segmenter
 
 EXPORT_FORMAT = "opa-model"
 EXPORT_NAME = "model.pt"
@@ -158,17 +159,7 @@ def load_segmenter_weights(model: Any, path: str | Path) -> Path:
 
     ``path`` is a ``segmenter.pt`` or the pre-training folder holding one.
     """
-    path = Path(path)
-    if path.is_dir():
-        if not (path / "segmenter.pt").is_file():
-            raise FileNotFoundError(f"{path}: a folder without segmenter.pt{_folder_hint(path)}")
-        path = path / "segmenter.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no segmenter checkpoint (made by `opa pretrain-seg DATA --out DIR`)")
-    blob = read_torch_file(path, "a segmenter (opa pretrain-seg's segmenter.pt)")
-    kind = kind_of(blob)
-    if kind != "segmenter":
-        raise ValueError(f"{path}: {KINDS[kind]}, not a segmenter; {_segmenter_instead(path, kind)}")
+    path, blob = _segmenter_file(path)
     saved = blob["config"]
     ours = config_lib.to_dict(model.cfg.segmenter)
     # The settings that give the weights their shapes (and the frame size they were trained at); a file
@@ -184,6 +175,34 @@ def load_segmenter_weights(model: Any, path: str | Path) -> Path:
         raise ValueError(f"{path}: its weights do not fit model.segmenter "
                          f"({_first_sentence(err)})") from None
     return path
+
+
+def load_segmenter(path: str | Path) -> Any:
+    """The Segmenter a ``segmenter.pt`` of ``opa pretrain-seg`` holds (or the pre-training folder holding one),
+    built with its own saved settings, in eval mode."""
+    path, blob = _segmenter_file(path)
+    seg = build_segmenter(config_lib.load(SegmenterConfig, overrides=blob["config"]), load_weights=False)
+    try:
+        seg.load_state_dict(blob["state_dict"])
+    except RuntimeError as err:
+        raise ValueError(f"{path}: its weights do not fit its own settings ({_first_sentence(err)})") from None
+    return seg.eval()
+
+
+def _segmenter_file(path: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The ``segmenter.pt`` at ``path`` (or in the folder ``path``) and its contents; a clear error for anything else."""
+    path = Path(path)
+    if path.is_dir():
+        if not (path / "segmenter.pt").is_file():
+            raise FileNotFoundError(f"{path}: a folder without segmenter.pt{_folder_hint(path)}")
+        path = path / "segmenter.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no segmenter checkpoint (made by `opa pretrain-seg DATA --out DIR`)")
+    blob = read_torch_file(path, "a segmenter (opa pretrain-seg's segmenter.pt)")
+    kind = kind_of(blob)
+    if kind != "segmenter":
+        raise ValueError(f"{path}: {KINDS[kind]}, not a segmenter; {_segmenter_instead(path, kind)}")
+    return path, blob
 
 
 def _folder_hint(folder: Path) -> str:

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from opa import config as config_lib
-from opa.checkpoint import checkpoint_of, load_checkpoint, load_segmenter_weights
+from opa.checkpoint import checkpoint_of, load_checkpoint, load_segmenter, load_segmenter_weights
 from opa.cli import main
 from opa.io import atomic_torch_save, read_json, write_image
 from opa.model import OPA
@@ -126,6 +126,18 @@ def test_a_segmenter_with_other_head_widths_is_refused_naming_the_setting(tmp_pa
     load_segmenter_weights(model, tmp_path / "segmenter.pt")
     assert model.segmenter.model.roi_heads.box_head.fc6.out_features == 64
     assert all(torch.equal(v, seg.state_dict()[k]) for k, v in model.segmenter.state_dict().items())
+
+
+def test_a_segmenter_pt_loads_alone_with_its_own_settings_and_anything_else_is_refused(seg_dir, tmp_path):
+    # diagnostics/segmenter_ap.py scores a segmenter.pt on any data set, with no model config to fit it into.
+    narrow = dataclasses.replace(_cfg().model.segmenter, box_head_width=64, mask_head_width=32)
+    seg = build_segmenter(narrow)
+    torch.save({"config": config_lib.to_dict(narrow), "state_dict": seg.state_dict()}, tmp_path / "segmenter.pt")
+    loaded = load_segmenter(tmp_path)
+    assert loaded.cfg == narrow and not loaded.training
+    assert all(torch.equal(v, seg.state_dict()[k]) for k, v in loaded.state_dict().items())
+    with pytest.raises(ValueError, match=f"pass {seg_dir / 'segmenter.pt'}"):
+        load_segmenter(seg_dir / "checkpoints" / "last.ckpt")
 
 # ---- B: warnings and messages ----------------------------------------------------------
 

@@ -34,8 +34,12 @@ class AugmentConfig:
                              f"{self.brightness}, {self.contrast}, {self.saturation}, {self.hue}")
 
     @property
+    def jitters(self) -> bool:
+        return max(self.brightness, self.contrast, self.saturation, self.hue) > 0
+
+    @property
     def active(self) -> bool:
-        return self.flip > 0 or max(self.brightness, self.contrast, self.saturation, self.hue) > 0
+        return self.flip > 0 or self.jitters
 
 
 class Augmented(Dataset):
@@ -50,7 +54,7 @@ class Augmented(Dataset):
         steps: list[v2.Transform] = []
         if cfg.flip > 0:
             steps.append(v2.RandomHorizontalFlip(cfg.flip))
-        if max(cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue) > 0:
+        if cfg.jitters:
             steps.append(v2.ColorJitter(cfg.brightness, cfg.contrast, cfg.saturation, cfg.hue))
         self.transform = v2.Compose(steps)
 

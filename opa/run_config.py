@@ -75,6 +75,10 @@ class SelfTrainConfig:
     every: int = option(2, "label every k-th training frame; the next round trains on those frames only, so no "
                            "frame teaches that an unlabelled static object is background")
     steps: int | None = option(None, "steps of each later round, fine-tuning the last round's weights (unset: steps)")
+    frames: Literal["steps", "all"] | int = option(
+        "steps", "frames labelled, evenly spaced over the training videos: steps = as many as the next round's "
+        "steps read (steps x batch_size; it trains on the labelled frames only, so more would never be seen), "
+        "all, or a number")
 
     def __post_init__(self) -> None:
         if not 0 < self.score <= 1 or not 0 <= self.overlap <= 1 or self.every < 1:
@@ -82,6 +86,8 @@ class SelfTrainConfig:
                              f"{self.score}, {self.overlap}, {self.every}")
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"self_train.steps must be >= 1, got {self.steps}")
+        if self.frames not in ("steps", "all") and not (isinstance(self.frames, int) and self.frames >= 1):
+            raise ValueError(f"self_train.frames must be steps, all or a positive number, got {self.frames!r}")
 
 
 @dataclass
@@ -108,12 +114,18 @@ class PretrainSegConfig(RunConfig):
     val_every: int = option(250, "steps between validations (pseudo-label loss on val) and checkpoints")
     eval_split: str = option("test", "split scored against ground truth after training")
     eval_every: int = option(2, "score every k-th frame of the eval split")
+    eval_frames: int = option(
+        0, "at most this many of those frames scored, evenly spaced over the split's videos (0: all of them). "
+        "Scoring is not training time: on 200 videos of 32 frames the 640 test frames took about 1.5 min per "
+        "scoring, three times a pre-training, so more data cost the quickstart minutes no bound held")
     viz: int = option(6, "test frames drawn before/after training (the paper's Fig. 5)")
     curve_every: int = option(0, "every this many steps, mask AP50 on curve_frames eval frames into OUT/ap_curve.json "
                                  "(AP against steps and minutes, to choose a step budget); 0: off")
     curve_frames: int = option(100, "eval-split frames (evenly spaced) scored for the AP curve")
 
     def __post_init__(self) -> None:
+        if self.eval_frames < 0:
+            raise ValueError(f"eval_frames must be >= 0 (0: all), got {self.eval_frames}")
         if self.curve_every < 0 or self.curve_frames < 1:
             raise ValueError(f"curve_every must be >= 0 and curve_frames >= 1, got {self.curve_every}, "
                              f"{self.curve_frames}")
@@ -178,6 +190,13 @@ class StagedConfig:
     epoch_steps: int = option(50, "steps in a stage-1 epoch (validation, checkpoint and learning-rate decay "
                                    "happen once an epoch)")
     batch_size: int | None = option(None, "clips per stage-1 step (unset: batch_size)")
+    flip: float = option(
+        0.0, "the chance that a cached training clip (dynamics stage and stage 1) is mirrored left to right: its "
+        "frames, boxes, masks and patch features. A stack falls, rests and topples the same in a mirror, so D "
+        "sees twice the motions (its dynamics stage on 56 videos overfits: validation L_con_box rises after "
+        "about 400 steps). The features are the feature maps flipped, not those of the mirrored frame: exact "
+        "for a D that reads masks alone (model.dynamics.inputs: mask). The joint stage reads clips unmirrored. With the "
+        "relational D at 0.5 it kept validation L_con_box lower but OPA no better (docs/results.md, ninth session)")
     cache: CacheConfig = field(default_factory=CacheConfig)
 
     def __post_init__(self) -> None:
@@ -191,6 +210,8 @@ class StagedConfig:
                              f"{self.dynamics_batch_size}, {self.dynamics_horizon}")
         if self.epoch_steps < 1:
             raise ValueError(f"staged.epoch_steps must be positive, got {self.epoch_steps}")
+        if not 0.0 <= self.flip <= 1.0:
+            raise ValueError(f"staged.flip is a probability, in [0, 1], got {self.flip}")
 
 
 METHODS = ("opa", "opa-oracle", "nofactor", "nofactor-gt", "simvp")

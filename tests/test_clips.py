@@ -82,3 +82,32 @@ def test_collate_pads_objects_with_valid_mask(tiny_sim):
 def test_bad_clip_settings_rejected():
     with pytest.raises(ValueError):
         ClipConfig(stride=0)
+
+
+def test_motion_starts_draw_clips_where_the_flow_saw_motion_and_still_ones_less(tiny_labels):
+    """clips.starts=motion: a clip whose frames the pseudo labels mark as moving is drawn more often than one
+    where nothing moves, a still clip still gets drawn (motion_floor), and the draw repeats by seed and epoch."""
+    from opa.data.coco import moving_share
+    from opa.io import read_json
+
+    cfg = ClipConfig(starts="motion", stride=1, context=1, horizon=1, size=16)
+    names = [rec.name for rec in Store(tiny_labels).videos("train")]
+    # Only frames 6 and 7 move, in every video: start 6 (frames 6, 7) is the only clip all in motion.
+    moving = {name: {f: (0.1 if f in (6, 7) else 0.0) for f in range(10)} for name in names}
+    ds = ClipDataset(tiny_labels, "train", cfg, seed=1, moving=moving)
+    counts = np.zeros(9)
+    for epoch in range(300):
+        ds.set_epoch(epoch)
+        for i in range(len(ds)):
+            counts[ds.start_of(i)] += 1
+    assert counts[6] > 1.5 * counts[5] and counts[5] > 4 * counts[0] > 0  # half a clip moves: in between
+    again = ClipDataset(tiny_labels, "train", cfg, seed=1, moving=moving)
+    again.set_epoch(299)
+    assert [again.start_of(i) for i in range(len(again))] == [ds.start_of(i) for i in range(len(ds))]
+    # With the real pseudo labels every start can still be drawn; without them, a clear error.
+    real = moving_share(read_json(tiny_labels / "labels" / "pseudo_train.json"))
+    assert set(real) == set(names) and all(0 <= v <= 1 for frames in real.values() for v in frames.values())
+    w = ClipDataset(tiny_labels, "train", cfg, moving=real).weights
+    assert all(x is None or (np.all(x > 0) and abs(x.sum() - 1) < 1e-9) for x in w)
+    with pytest.raises(ValueError, match="pseudo labels"):
+        ClipDataset(tiny_labels, "train", cfg)

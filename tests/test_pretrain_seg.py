@@ -72,6 +72,11 @@ def test_self_labels_add_confident_detections_that_no_motion_mask_covers(tmp_pat
     info = coco["info"]["self_training"]
     assert info["round"] == 2 and info["added"] == 2 and info["score"] == 0.8 and info["overlap"] == 0.3
     assert len({a["id"] for a in coco["annotations"]}) == 4
+    # A bound on the frames labelled keeps them evenly spaced.
+    from opa.training.self_train import evenly_spaced
+    assert evenly_spaced(list(range(10)), 4) == [0, 2, 5, 7] and evenly_spaced([1, 2], 4) == [1, 2]
+    one = self_labels(tmp_path, base, detect, 64, SelfTrainConfig(score=0.8, overlap=0.3, every=2), round_=1, limit=1)
+    assert [im["frame"] for im in one["images"]] == [0] and one["info"]["self_training"]["images"] == 1
 
 
 def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
@@ -79,13 +84,16 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
 
     out = tmp_path / "seg"
     cfg = _cfg(rounds=2, viz=0, self_train=SelfTrainConfig(score=0.01, overlap=1.0, every=2, steps=2),
-               curve_every=2, curve_frames=3, precision="32-true")
+               curve_every=2, curve_frames=3, precision="32-true", eval_frames=5)
     report = pretrain_segmenter(tiny_labels, out, cfg, log=lambda m: None)
     ev = json.loads((out / "eval.json").read_text())
     assert [e["round"] for e in ev["rounds"]] == [1, 2] and [e["steps"] for e in ev["rounds"]] == [4, 2]
     for e in ev["rounds"]:
         assert set(e["after"]) >= {"all", "static", "moving"}
+    assert ev["after"]["images"] == ev["rounds"][0]["after"]["images"] == 5  # eval_frames bounds the scoring
     labels = json.loads((out / "round2" / "labels_train.json").read_text())
+    # Round 2 reads 2 steps x 2 frames: that many are labelled (of 15), from more than one video.
+    assert len(labels["images"]) == 4 and len({im["video"] for im in labels["images"]}) > 1
     st = labels["info"]["self_training"]
     assert st["added"] == sum(a["source"] == "self" for a in labels["annotations"]) == ev["rounds"][1]["self_training"]["added"]
     assert (out / "segmenter.pt").read_bytes() == (out / "round2" / "segmenter.pt").read_bytes()

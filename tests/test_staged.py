@@ -368,3 +368,34 @@ def test_a_dynamics_stage_that_needs_no_features_reads_none_and_loses_nothing(ti
     assert float(want["L_con_box_static"]) > 0
     for k in ("L", "L_con_box", "L_con_patch"):
         assert torch.equal(want[k], got[k]), k
+
+
+def test_mirrored_cached_clips_carry_their_objects_along_and_repeat(tiny_labels, segmenter_run, tmp_path):
+    """staged.flip: a mirrored clip is a consistent clip (each object's mask, pasted at its box, lands where the
+    mirrored frame has it), padding stays padding, and which clips are mirrored repeats with the seed."""
+    from opa.boxes import paste, xyxy_to_cxcywh
+
+    model = _model(segmenter_run, True, "model.generator.mask_size=28")
+    clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
+    folder = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=1, batch_size=3), log=QUIET)
+    plain, mirrored = CachedClips(folder, "train", clips), CachedClips(folder, "train", clips, flip=1.0)
+    a, b = plain[0], mirrored[0]
+    assert torch.equal(b["frames"], a["frames"].flip(-1))
+    used = torch.arange(a["boxes"].shape[1])[None, :] < a["count"][:, None]
+    assert used.any() and not used.all()  # objects and padding rows both present
+    assert torch.equal(b["boxes"][~used], a["boxes"][~used])
+
+    def drawn(item: dict) -> torch.Tensor:
+        boxes = xyxy_to_cxcywh(item["boxes"][used], 64)
+        return paste(item["masks"][used][:, None].float(), boxes, (64, 64))
+
+    assert (drawn(b) - drawn(a).flip(-1)).abs().max() < 1e-4
+    # Half the clips mirrored: both kinds over a few epochs, the same ones again for the same seed.
+    def picks(seed: int) -> list[bool]:
+        half = CachedClips(folder, "train", clips, seed=seed, flip=0.5)
+        out = []
+        for epoch in range(4):
+            half.set_epoch(epoch)
+            out += [not torch.equal(half[i]["frames"], plain[i]["frames"]) for i in range(len(half))]
+        return out
+    assert picks(3) == picks(3) and 0 < sum(picks(3)) < len(picks(3))

@@ -71,6 +71,10 @@ simvp: {spatial: 16, temporal: 64, spatial_layers: 4, translator_layers: 3, kern
 # objects 0.730 / 0.813 x copy-last own / unseen over 3 seeds (random: 0.857 / 0.905), but OPA with the quickstart's
 # segmenter 0.990 / 0.847 and 0.968 / 1.040 over 2 seeds (random: 0.951 / 0.895), and a recording has no common
 # phase to fix a start at (docs/results.md, "Training on the paper's clip").
+# Not starts: motion (drawn by how much the pseudo labels' flow masks move in the clip): on 200 videos of 32
+# frames, which come to rest by frame 20, it took OPA from 0.929 / 0.920 to 0.910 / 0.867 x copy-last own test /
+# unseen look over two seeds, but on the quickstart's 80 videos of 16 frames from 0.864 / 0.793 to 0.877 / 0.835
+# (docs/results.md, ninth session). Set it for recordings much longer than what moves in them.
 clips: {size: 112, starts: random, stride: 2, context: 1, horizon: 3}
 val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
 # ema 0.98: the model a run hands on (validation, best.ckpt, last.ckpt) is the moving average of its weights over

@@ -20,6 +20,9 @@ skip_empty: true
 val_every: 250
 eval_split: test
 eval_every: 4
+# At most 160 test frames scored (evenly spaced): the quickstart's 80 videos give 128, and 200 videos of 32 frames
+# 640, whose three scorings took about 4.5 of that run's 14.3 pre-training minutes (docs/results.md, ninth session).
+eval_frames: 160
 viz: 6
 curve_every: 150
 curve_frames: 100

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Mapping
 
 import cv2
 import numpy as np
@@ -27,11 +27,18 @@ class ClipConfig:
     context: int = option(1, "input frames")
     horizon: int = option(3, "predicted frames")
     size: int = option(112, "model resolution in pixels (square)")
-    starts: Literal["fixed", "random", "all"] = option(
-        "fixed", "fixed: one clip per video at `start`; random: one per video at a random start; all: every start")
+    starts: Literal["fixed", "random", "motion", "all"] = option(
+        "fixed", "fixed: one clip per video at `start`; random: one per video at a random start; motion: at a random "
+        "start drawn in proportion to how much moves in the clip's frames (the share of each frame the pseudo "
+        "labels' flow masks cover, averaged over the clip, plus motion_floor times its mean over all clips, so "
+        "still clips are drawn too, less often); all: every start")
+    motion_floor: float = option(
+        0.25, "starts: motion: the weight every clip has beside its motion, as a multiple of the mean motion (0: "
+        "clips where nothing moves are never drawn)")
 
     def __post_init__(self) -> None:
-        if self.start < 0 or self.stride < 1 or self.context < 1 or self.horizon < 0 or self.size < 8:
+        if (self.start < 0 or self.stride < 1 or self.context < 1 or self.horizon < 0 or self.size < 8
+                or self.motion_floor < 0):
             raise ValueError(f"invalid clip settings: {self}")
 
     @property
@@ -56,12 +63,38 @@ def valid_starts(num_frames: int, cfg: ClipConfig) -> list[int]:
     return list(range(0, num_frames - cfg.span + 1))
 
 
-def draw_start(starts: list[int], seed: int, epoch: int, index: int) -> int:
-    """Clip ``index``'s start in ``epoch``: seeded by (seed, epoch, index), so runs and resumed runs repeat."""
+def draw_start(starts: list[int], seed: int, epoch: int, index: int, weights: np.ndarray | None = None) -> int:
+    """Clip ``index``'s start in ``epoch``: seeded by (seed, epoch, index), so runs and resumed runs repeat;
+    with ``weights`` (one per start, summing to 1) drawn in proportion to them."""
     if len(starts) == 1:
         return starts[0]
     rng = np.random.default_rng([seed, epoch, index])
+    if weights is not None:
+        return int(starts[rng.choice(len(starts), p=weights)])
     return int(starts[rng.integers(len(starts))])
+
+
+def motion_weights(items: list[tuple[str, list[int]]], cfg: ClipConfig,
+                   moving: Mapping[str, Mapping[int, float]] | None, where: str) -> list[np.ndarray | None]:
+    """``starts: motion``: per item (video, its starts) the probabilities of its starts, each start's motion
+    (the mean moving share of the clip's frames that have labels; see :func:`opa.data.coco.moving_share`)
+    plus ``motion_floor`` times the mean over every item's starts. None per item for other start rules, or
+    where nothing moves anywhere (uniform then)."""
+    if cfg.starts != "motion":
+        return [None] * len(items)
+    if moving is None:
+        raise ValueError(f"{where}: clips.starts=motion draws clips by what the flow saw move, and needs the "
+                         f"pseudo labels (run `opa pseudo-label` first), or set clips.starts=random")
+    raw = []
+    for video, starts in items:
+        frames = moving.get(video, {})
+        raw.append(np.array([np.mean([frames[f] for f in clip_indices(s, cfg) if f in frames] or [0.0])
+                             for s in starts]))
+    mean = float(np.concatenate(raw).mean()) if raw else 0.0
+    if mean <= 0:
+        return [None] * len(items)
+    weights = [r + cfg.motion_floor * mean for r in raw]
+    return [w / w.sum() for w in weights]
 
 
 def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:
@@ -116,7 +149,8 @@ class ClipDataset(Dataset):
     """
 
     def __init__(self, root: str | Path, split: str, cfg: ClipConfig | None = None, with_gt: bool = True,
-                 seed: int = 0, labels: str | Path | None = None):
+                 seed: int = 0, labels: str | Path | None = None,
+                 moving: Mapping[str, Mapping[int, float]] | None = None):
         self.cfg = cfg or ClipConfig()
         self.store = store.Store(root)
         self.with_gt = with_gt
@@ -135,6 +169,8 @@ class ClipDataset(Dataset):
                 self.items.extend((rec, [s]) for s in starts)
             else:
                 self.items.append((rec, starts))
+        # starts: motion: what moves in each clip (``moving``: opa.data.coco.moving_share of the pseudo labels).
+        self.weights = motion_weights([(rec.name, st) for rec, st in self.items], self.cfg, moving, str(root))
 
     def set_epoch(self, epoch: int) -> None:
         """Random starts are drawn from (seed, epoch, index), so runs repeat."""
@@ -144,7 +180,7 @@ class ClipDataset(Dataset):
         return len(self.items)
 
     def start_of(self, i: int) -> int:
-        return draw_start(self.items[i][1], self.seed, self.epoch, i)
+        return draw_start(self.items[i][1], self.seed, self.epoch, i, self.weights[i])
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         rec, _ = self.items[i]

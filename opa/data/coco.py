@@ -117,6 +117,19 @@ class CocoInstances(Dataset):
         return target
 
 
+def moving_share(coco: dict[str, Any]) -> dict[str, dict[int, float]]:
+    """Per video and frame of a pseudo-label COCO dict (``opa pseudo-label``), the share of the frame its masks
+    cover: how much the optical flow saw move there. No annotation is read, only what the method itself made."""
+    area: dict[int, float] = {}
+    for a in coco["annotations"]:
+        area[a["image_id"]] = area.get(a["image_id"], 0.0) + float(a["area"])
+    out: dict[str, dict[int, float]] = {}
+    for im in coco["images"]:
+        if "video" in im and "frame" in im:
+            out.setdefault(im["video"], {})[int(im["frame"])] = area.get(im["id"], 0.0) / (im["height"] * im["width"])
+    return out
+
+
 def empty_target(size: int) -> dict[str, torch.Tensor]:
     """The target of a frame without pseudo labels (e.g. a video's last frame: no flow to a successor)."""
     return {"boxes": torch.zeros((0, 4)), "masks": torch.zeros((0, size, size), dtype=torch.uint8),

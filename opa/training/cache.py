@@ -47,7 +47,8 @@ from tqdm import tqdm
 
 from opa import config as config_lib
 from opa.data import store
-from opa.data.clips import ClipConfig, clip_indices, draw_start, gt_at_frames, resize_frame, valid_starts
+from opa.data.clips import (ClipConfig, clip_indices, draw_start, gt_at_frames, motion_weights, resize_frame,
+                            valid_starts)
 from opa.boxes import cxcywh_to_xyxy
 from opa.io import atomic_write_json, read_json
 from opa.model import OPA, FrameObjects, patch_mask
@@ -236,11 +237,14 @@ class CachedClips(Dataset):
     the cached frames; random starts are drawn from (seed, epoch, index) in the same way.
     ``frames=False`` leaves the frames out (the dynamics stage reads only the objects), ``features=False``
     the patch features (a D that reads masks alone and carries the features: they are then (T, D, 0, P, P),
-    and a batch reads a tenth of the bytes).
+    and a batch reads a tenth of the bytes). With ``flip`` p, a clip is mirrored left to right with chance p
+    (``staged.flip``), drawn like its start from (seed, epoch, index): frames, masks and features flipped, each
+    object's box x0, x1 -> S - x1, S - x0. ``moving``: for ``starts: motion``, as
+    :class:`opa.data.clips.ClipDataset`'s.
     """
 
     def __init__(self, folder: str | Path, split: str, cfg: ClipConfig, seed: int = 0, frames: bool = True,
-                 features: bool = True):
+                 features: bool = True, flip: float = 0.0, moving: Mapping[str, Mapping[int, float]] | None = None):
         folder = Path(folder)
         index = read_json(folder / "index.json")
         done = len(index["videos"]) if index.get("complete") else index.get("videos_done", 0)
@@ -250,7 +254,8 @@ class CachedClips(Dataset):
         if cfg.stride % every or (cfg.starts == "fixed" and cfg.start % every):
             raise ValueError(f"clips with start {cfg.start} and stride {cfg.stride} need frames the cache "
                              f"skips (it holds every {every}th frame); set staged.cache.every to a divisor")
-        self.cfg, self.seed, self.epoch = cfg, seed, 0
+        self.cfg, self.seed, self.epoch, self.flip = cfg, seed, 0, flip
+        self.size = int(index["size"])
         skipped = {name for name, kept in (("frames", frames), ("feats", features)) if not kept}
         self.arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS
                        if name not in skipped}
@@ -267,6 +272,7 @@ class CachedClips(Dataset):
                 self.items.extend((v["name"], rows, [s]) for s in starts)
             elif starts:
                 self.items.append((v["name"], rows, starts))
+        self.weights = motion_weights([(name, st) for name, _, st in self.items], cfg, moving, str(folder))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -276,7 +282,7 @@ class CachedClips(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         name, frame_rows, starts = self.items[i]
-        start = draw_start(starts, self.seed, self.epoch, i)
+        start = draw_start(starts, self.seed, self.epoch, i, self.weights[i])
         rows = [frame_rows[f] for f in clip_indices(start, self.cfg)]
         a = {k: torch.from_numpy(np.ascontiguousarray(v[rows])) for k, v in self.arrays.items()}
         feats = a["feats"] if "feats" in a else torch.zeros(*a["scores"].shape, 0, self.patch, self.patch,
@@ -285,7 +291,20 @@ class CachedClips(Dataset):
                 "scores": a["scores"], "count": a["count"].long(), "masks": a["masks"], "feats": feats}
         if "frames" in a:
             item["frames"] = a["frames"].permute(0, 3, 1, 2).float().div_(255.0)
+        if self.flip and np.random.default_rng([self.seed, self.epoch, i, 1]).random() < self.flip:
+            item = self._mirrored(item)
         return item
+
+    def _mirrored(self, item: dict[str, Any]) -> dict[str, Any]:
+        """The clip mirrored left to right; padding rows (past each frame's count) stay as they were."""
+        boxes = item["boxes"].clone()
+        used = torch.arange(boxes.shape[1])[None, :] < item["count"][:, None]
+        boxes[..., 0] = torch.where(used, self.size - item["boxes"][..., 2], boxes[..., 0])
+        boxes[..., 2] = torch.where(used, self.size - item["boxes"][..., 0], boxes[..., 2])
+        out = {**item, "boxes": boxes, "masks": item["masks"].flip(-1), "feats": item["feats"].flip(-1)}
+        if "frames" in item:
+            out["frames"] = item["frames"].flip(-1)
+        return out
 
 
 def find_objects(model: OPA, clips: torch.Tensor) -> FrameObjects:

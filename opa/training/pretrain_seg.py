@@ -36,6 +36,7 @@ from opa.run_config import PretrainSegConfig, with_machine_precision  # noqa: F4
 from opa.segmenter import Segmenter, build_segmenter
 from opa.training.checkpoint_io import AtomicCheckpointIO
 from opa.training.lightning_log import lightning_log
+from opa.training.self_train import evenly_spaced
 from opa.viz import grid, overlay, write_index
 
 
@@ -96,8 +97,7 @@ class APCurve(L.Callback):
     def __init__(self, path: Path, root: Path, gt: dict[str, Any], every: int, frames: int, size: int,
                  precision: str):
         self.path, self.root, self.every, self.size, self.precision = path, root, every, size, precision
-        step = max(1, len(gt["images"]) // frames)
-        images = gt["images"][::step][:frames]
+        images = evenly_spaced(gt["images"], frames)
         ids = {im["id"] for im in images}
         self.gt = {**gt, "images": images, "annotations": [a for a in gt["annotations"] if a["image_id"] in ids]}
         self.points: list[dict[str, Any]] = read_json(path)["points"] if path.is_file() else []
@@ -205,6 +205,10 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
         _load_weights(module.segmenter, init)
     has_gt = any(r.has_gt for r in Store(root).videos(cfg.eval_split))
     gt = ground_truth_coco(root, cfg.eval_split, every=cfg.eval_every) if has_gt else None
+    if gt is not None and cfg.eval_frames:
+        images = evenly_spaced(gt["images"], cfg.eval_frames)
+        ids = {im["id"] for im in images}
+        gt = {**gt, "images": images, "annotations": [a for a in gt["annotations"] if a["image_id"] in ids]}
     viz_images = _viz_images(gt, cfg.viz, cfg.seed) if gt else []
     ckpt_dir = out / "checkpoints"
     last = ckpt_dir / "last.ckpt"
@@ -344,8 +348,10 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
         if r < cfg.rounds:
             seg = _load_weights(build_segmenter(cfg.segmenter), init)
             labels = out / f"round{r + 1}" / "labels_train.json"
+            frames = cfg.self_train.frames
+            limit = round_steps[r] * cfg.batch_size if frames == "steps" else None if frames == "all" else frames
             info = write_self_labels(labels, root, base, detect_fn(seg, cfg.precision), cfg.segmenter.image_size,
-                                     cfg.self_train, r, log)
+                                     cfg.self_train, r, log, limit=limit)
     atomic_write_bytes(out / "segmenter.pt", init.read_bytes())
     first = read_json(out / "round1" / "eval_before.json") if (out / "round1" / "eval_before.json").is_file() else None
     if "after" in rounds[-1]:

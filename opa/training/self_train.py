@@ -31,6 +31,14 @@ from opa.run_config import SelfTrainConfig
 Detector = Callable[[torch.Tensor], Any]
 
 
+def evenly_spaced(items: list[Any], limit: int | None) -> list[Any]:
+    """At most ``limit`` of ``items``, evenly spaced from the first (all of them when ``limit`` is None or
+    not below their number): over a list sorted by video, a few frames of every video, not all of a few."""
+    if limit is None or len(items) <= limit:
+        return items
+    return [items[int(k * len(items) / limit)] for k in range(limit)]
+
+
 def covered_share(mask: np.ndarray, motion: list[np.ndarray]) -> float:
     """The largest share of ``mask``'s pixels that one motion mask covers (0 without motion masks)."""
     area = mask.sum()
@@ -40,16 +48,17 @@ def covered_share(mask: np.ndarray, motion: list[np.ndarray]) -> float:
 
 
 def self_labels(root: str | Path, base: dict[str, Any], detect: Detector, size: int, cfg: SelfTrainConfig,
-                round_: int, batch_size: int = 16) -> dict[str, Any]:
+                round_: int, batch_size: int = 16, limit: int | None = None) -> dict[str, Any]:
     """The next round's COCO labels: ``base``'s motion masks plus confident detections no motion mask covers.
 
     ``detect`` maps a batch of frames (B, 3, size, size) to detections (the
     segmenter in eval mode); ``base`` is the motion labels' COCO dict
-    (``labels/pseudo_train.json``).
+    (``labels/pseudo_train.json``). ``limit``: at most that many frames, evenly
+    spaced over the videos (every ``every``-th frame first).
     """
     root = Path(root)
     images = sorted(base["images"], key=lambda im: (im.get("video", ""), im.get("frame", 0), im["id"]))
-    keep = [im for im in images if im.get("frame", 0) % cfg.every == 0]
+    keep = evenly_spaced([im for im in images if im.get("frame", 0) % cfg.every == 0], limit)
     motion: dict[int, list[dict[str, Any]]] = {im["id"]: [] for im in keep}
     for a in base["annotations"]:
         if a["image_id"] in motion:
@@ -90,14 +99,14 @@ def self_labels(root: str | Path, base: dict[str, Any], detect: Detector, size: 
 
 
 def write_self_labels(path: Path, root: Path, base_path: Path, detect: Detector, size: int, cfg: SelfTrainConfig,
-                      round_: int, log: Callable[[str], None] = print) -> dict[str, Any]:
+                      round_: int, log: Callable[[str], None] = print, limit: int | None = None) -> dict[str, Any]:
     """:func:`self_labels` written atomically to ``path``; an existing complete file is reused (resume)."""
     if path.is_file():
         try:
             return read_json(path)["info"]["self_training"]
         except (ValueError, KeyError):
             pass  # a file from elsewhere: made again
-    coco = self_labels(root, read_json(base_path), detect, size, cfg, round_)
+    coco = self_labels(root, read_json(base_path), detect, size, cfg, round_, limit=limit)
     atomic_write_json(path, coco, indent=None)
     info = coco["info"]["self_training"]
     log(f"{path}: round {round_ + 1} labels, {info['motion_annotations']} motion masks + {info['added']} "

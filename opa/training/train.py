@@ -22,6 +22,7 @@ from tqdm import tqdm
 from opa import config as config_lib
 from opa.checkpoint import load_checkpoint, load_segmenter_weights, read_torch_file  # noqa: F401 (re-exported)
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips, gt_since
+from opa.data.coco import moving_share
 from opa.evaluation.prediction import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
 from opa.model import OPA
@@ -405,7 +406,12 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     atomic_write_json(out / "run.json", run_info)
 
     with_gt = uses_ground_truth(cfg)
-    train_ds = ClipDataset(root, "train", cfg.clips, with_gt=with_gt, seed=cfg.seed, labels=labels)
+    # clips.starts: motion weighs each training clip by what the flow saw move in it (the pseudo labels), for every
+    # method alike; the baselines read the file for that alone.
+    label_path = label_file(root, "train")
+    moving = (moving_share(read_json(label_path)) if cfg.clips.starts == "motion" and label_path.is_file()
+              else None)
+    train_ds = ClipDataset(root, "train", cfg.clips, with_gt=with_gt, seed=cfg.seed, labels=labels, moving=moving)
     if len(train_ds) == 0:
         raise ValueError(f"{root}: no training clips (videos too short for {cfg.clips})")
     if with_gt and not any(rec.has_gt for rec in train_ds.store.videos("train")):
@@ -434,7 +440,7 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         run_info["cache"] = {"folder": str(cache), "seconds": cache_seconds, "complete": bool(index["complete"]),
                              "videos": index.get("videos_done", len(index["videos"])), "of": len(index["videos"])}
         atomic_write_json(out / "run.json", run_info)
-        cached_train = CachedClips(cache, "train", cfg.clips, seed=cfg.seed)
+        cached_train = CachedClips(cache, "train", cfg.clips, seed=cfg.seed, flip=cfg.staged.flip, moving=moving)
         cached_val = CachedClips(cache, "val", cfg.val_clips)
         if len(cached_train) == 0:
             raise ValueError(f"{cache}: no cached training clips for {cfg.clips}")
@@ -447,7 +453,8 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         if cfg.staged.dynamics_share > 0:
             # Only the objects: D's stage renders no frame, so none is read; nor features D neither reads nor changes.
             dyn = CachedClips(cache, "train", replace(cfg.clips, horizon=cfg.staged.dynamics_horizon),
-                              seed=cfg.seed, frames=False, features=cfg.model.dynamics.reads_features)
+                              seed=cfg.seed, frames=False, features=cfg.model.dynamics.reads_features,
+                              flip=cfg.staged.flip, moving=moving)
             if len(dyn) == 0:
                 raise ValueError(f"{cache}: no cached training clips of horizon {cfg.staged.dynamics_horizon} "
                                  f"for the dynamics stage; lower staged.dynamics_horizon")

@@ -76,9 +76,9 @@ class SelfTrainConfig:
                            "frame teaches that an unlabelled static object is background")
     steps: int | None = option(None, "steps of each later round, fine-tuning the last round's weights (unset: steps)")
     frames: Literal["steps", "all"] | int = option(
-        "steps", "frames labelled, evenly spaced over the training videos: steps = as many as the next round's "
-        "steps read (steps x batch_size; it trains on the labelled frames only, so more would never be seen), "
-        "all, or a number")
+        "steps", "frames labelled, evenly spaced over the training videos (train_videos' only): steps = as many as "
+        "the next round's steps read (steps x batch_size x devices; it trains on the labelled frames only, so more "
+        "would never be seen), all, or a number")
 
     def __post_init__(self) -> None:
         if not 0 < self.score <= 1 or not 0 <= self.overlap <= 1 or self.every < 1:
@@ -191,7 +191,8 @@ class StagedConfig:
                                    "happen once an epoch)")
     batch_size: int | None = option(None, "clips per stage-1 step (unset: batch_size)")
     flip: float = option(
-        0.0, "the chance that a cached training clip (dynamics stage and stage 1) is mirrored left to right: its "
+        0.0, "the chance that a cached training clip (dynamics stage and stage 1) is mirrored left to right, drawn "
+        "per epoch like its start: its "
         "frames, boxes, masks and patch features. A stack falls, rests and topples the same in a mirror, so D "
         "sees twice the motions (its dynamics stage on 56 videos overfits: validation L_con_box rises after "
         "about 400 steps). The features are the feature maps flipped, not those of the mirrored frame: exact "

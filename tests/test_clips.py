@@ -108,6 +108,13 @@ def test_motion_starts_draw_clips_where_the_flow_saw_motion_and_still_ones_less(
     real = moving_share(read_json(tiny_labels / "labels" / "pseudo_train.json"))
     assert set(real) == set(names) and all(0 <= v <= 1 for frames in real.values() for v in frames.values())
     w = ClipDataset(tiny_labels, "train", cfg, moving=real).weights
+    assert any(x is not None for x in w)
     assert all(x is None or (np.all(x > 0) and abs(x.sum() - 1) < 1e-9) for x in w)
+    # No floor: a video where nothing moves is drawn uniformly, not as NaN probabilities.
+    still = {**moving, names[0]: {f: 0.0 for f in range(10)}}
+    bare = ClipDataset(tiny_labels, "train", ClipConfig(starts="motion", stride=1, context=1, horizon=1, size=16,
+                                                          motion_floor=0.0), moving=still)
+    assert bare.weights[0] is None and bare.weights[1][0] == 0.0
+    assert 0 <= bare.start_of(0) <= 8 and bare.start_of(1) in (5, 6, 7)
     with pytest.raises(ValueError, match="pseudo labels"):
         ClipDataset(tiny_labels, "train", cfg)

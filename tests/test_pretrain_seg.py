@@ -77,6 +77,8 @@ def test_self_labels_add_confident_detections_that_no_motion_mask_covers(tmp_pat
     assert evenly_spaced(list(range(10)), 4) == [0, 2, 5, 7] and evenly_spaced([1, 2], 4) == [1, 2]
     one = self_labels(tmp_path, base, detect, 64, SelfTrainConfig(score=0.8, overlap=0.3, every=2), round_=1, limit=1)
     assert [im["frame"] for im in one["images"]] == [0] and one["info"]["self_training"]["images"] == 1
+    none = self_labels(tmp_path, base, detect, 64, SelfTrainConfig(every=2), round_=1, videos=["another"])
+    assert none["images"] == [] and none["annotations"] == []  # train_videos: the others' frames only
 
 
 def test_rounds_self_train_and_resume(tiny_labels, tmp_path):

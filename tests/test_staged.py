@@ -384,6 +384,8 @@ def test_mirrored_cached_clips_carry_their_objects_along_and_repeat(tiny_labels,
     used = torch.arange(a["boxes"].shape[1])[None, :] < a["count"][:, None]
     assert used.any() and not used.all()  # objects and padding rows both present
     assert torch.equal(b["boxes"][~used], a["boxes"][~used])
+    assert torch.equal(b["feats"], a["feats"].flip(-1))
+    assert torch.equal(b["count"], a["count"]) and torch.equal(b["scores"], a["scores"])
 
     def drawn(item: dict) -> torch.Tensor:
         boxes = xyxy_to_cxcywh(item["boxes"][used], 64)
@@ -399,3 +401,6 @@ def test_mirrored_cached_clips_carry_their_objects_along_and_repeat(tiny_labels,
             out += [not torch.equal(half[i]["frames"], plain[i]["frames"]) for i in range(len(half))]
         return out
     assert picks(3) == picks(3) and 0 < sum(picks(3)) < len(picks(3))
+    # Motion starts read the frames random ones do: the same cache, whatever the floor.
+    key = lambda c: cache_mod.cache_key(model, tiny_labels / "manifest.json", CacheConfig(every=1), {"train": [c]})
+    assert key(replace(clips, starts="motion", motion_floor=0.5)) == key(replace(clips, starts="random"))

@@ -28,13 +28,14 @@ class ClipConfig:
     horizon: int = option(3, "predicted frames")
     size: int = option(112, "model resolution in pixels (square)")
     starts: Literal["fixed", "random", "motion", "all"] = option(
-        "fixed", "fixed: one clip per video at `start`; random: one per video at a random start; motion: at a random "
-        "start drawn in proportion to how much moves in the clip's frames (the share of each frame the pseudo "
-        "labels' flow masks cover, averaged over the clip, plus motion_floor times its mean over all clips, so "
-        "still clips are drawn too, less often); all: every start")
+        "fixed", "fixed: one clip per video at `start`; random: one per video at a random start; motion: one per "
+        "video (every video is still drawn once an epoch), its start drawn in proportion to how much moves in the "
+        "clip's frames (the share of each frame the pseudo labels' flow masks cover, averaged over the clip, plus "
+        "motion_floor times its mean over all clips, so still stretches are drawn too, less often; training clips "
+        "only); all: every start")
     motion_floor: float = option(
-        0.25, "starts: motion: the weight every clip has beside its motion, as a multiple of the mean motion (0: "
-        "clips where nothing moves are never drawn)")
+        0.25, "starts: motion: the weight every start has beside its motion, as a multiple of the mean motion (0: "
+        "a start where nothing moves is never drawn, unless nothing in its video moves: then all are alike)")
 
     def __post_init__(self) -> None:
         if (self.start < 0 or self.stride < 1 or self.context < 1 or self.horizon < 0 or self.size < 8
@@ -78,13 +79,14 @@ def motion_weights(items: list[tuple[str, list[int]]], cfg: ClipConfig,
                    moving: Mapping[str, Mapping[int, float]] | None, where: str) -> list[np.ndarray | None]:
     """``starts: motion``: per item (video, its starts) the probabilities of its starts, each start's motion
     (the mean moving share of the clip's frames that have labels; see :func:`opa.data.coco.moving_share`)
-    plus ``motion_floor`` times the mean over every item's starts. None per item for other start rules, or
-    where nothing moves anywhere (uniform then)."""
+    plus ``motion_floor`` times the mean over every item's starts. None (uniform) per item for other start
+    rules, where nothing moves anywhere, or, with no floor, in a video where nothing moves."""
     if cfg.starts != "motion":
         return [None] * len(items)
     if moving is None:
-        raise ValueError(f"{where}: clips.starts=motion draws clips by what the flow saw move, and needs the "
-                         f"pseudo labels (run `opa pseudo-label` first), or set clips.starts=random")
+        raise ValueError(f"{where}: starts=motion draws clips by what the flow saw move in them, which only the "
+                         f"training clips are told (clips.starts, from the pseudo labels: run `opa pseudo-label` "
+                         f"first); validation and evaluation clips take fixed, random or all")
     raw = []
     for video, starts in items:
         frames = moving.get(video, {})
@@ -94,7 +96,7 @@ def motion_weights(items: list[tuple[str, list[int]]], cfg: ClipConfig,
     if mean <= 0:
         return [None] * len(items)
     weights = [r + cfg.motion_floor * mean for r in raw]
-    return [w / w.sum() for w in weights]
+    return [w / w.sum() if w.sum() > 0 else None for w in weights]
 
 
 def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:

@@ -58,6 +58,16 @@ from opa.run_config import CacheConfig  # the settings live with the run configs
 _ARRAYS = ("frames", "boxes", "scores", "count", "masks", "feats")
 
 
+def _frames_key(clips: ClipConfig) -> dict[str, Any]:
+    """What of a clip config decides the frames it reads: motion starts read the frames random ones do, and
+    the key of a cache made before ``starts: motion`` existed stays valid."""
+    d = config_lib.to_dict(clips)
+    d.pop("motion_floor", None)
+    if d.get("starts") == "motion":
+        d["starts"] = "random"
+    return d
+
+
 def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
               clips: Mapping[str, Sequence[ClipConfig]] | None = None) -> str:
     """A digest of everything the cached arrays depend on."""
@@ -72,7 +82,7 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
     if model.mask_resolution != model.cfg.dynamics.patch_size:  # likewise: masks kept finer than the patch
         settings["masks"] = model.mask_resolution
     if clips is not None:
-        settings["clips"] = {split: [config_lib.to_dict(c) for c in cs] for split, cs in sorted(clips.items())}
+        settings["clips"] = {split: [_frames_key(c) for c in cs] for split, cs in sorted(clips.items())}
     h.update(json.dumps(settings, sort_keys=True).encode())
     h.update(manifest.read_bytes())
     return h.hexdigest()[:16]
@@ -291,6 +301,7 @@ class CachedClips(Dataset):
                 "scores": a["scores"], "count": a["count"].long(), "masks": a["masks"], "feats": feats}
         if "frames" in a:
             item["frames"] = a["frames"].permute(0, 3, 1, 2).float().div_(255.0)
+        # Drawn per (epoch, index), as the start is: within an epoch a clip is mirrored every time or never.
         if self.flip and np.random.default_rng([self.seed, self.epoch, i, 1]).random() < self.flip:
             item = self._mirrored(item)
         return item

@@ -97,7 +97,8 @@ class APCurve(L.Callback):
     def __init__(self, path: Path, root: Path, gt: dict[str, Any], every: int, frames: int, size: int,
                  precision: str):
         self.path, self.root, self.every, self.size, self.precision = path, root, every, size, precision
-        images = evenly_spaced(gt["images"], frames)
+        step = max(1, len(gt["images"]) // frames)  # as since the curve existed: a resumed curve's frames
+        images = gt["images"][::step][:frames]
         ids = {im["id"] for im in images}
         self.gt = {**gt, "images": images, "annotations": [a for a in gt["annotations"] if a["image_id"] in ids]}
         self.points: list[dict[str, Any]] = read_json(path)["points"] if path.is_file() else []
@@ -221,6 +222,10 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
         atomic_write_json(before_path, report["before"])
     elif gt is not None:
         report["before"] = read_json(before_path)
+        if report["before"].get("images") != len(gt["images"]):  # scored before eval_frames changed: again
+            log(f"scoring the untrained segmenter again on {len(gt['images'])} {cfg.eval_split} frames")
+            report["before"] = evaluate_detector(detect_fn(module.segmenter, cfg.precision), root, gt, size)
+            atomic_write_json(before_path, report["before"])
     # Drawn now and kept on disk, so a resumed run still shows the untrained model.
     before_files = [out / "viz" / f"before_{k:02d}.png" for k in range(len(viz_images))]
     if viz_images and not all(p.is_file() for p in before_files):
@@ -349,9 +354,10 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
             seg = _load_weights(build_segmenter(cfg.segmenter), init)
             labels = out / f"round{r + 1}" / "labels_train.json"
             frames = cfg.self_train.frames
-            limit = round_steps[r] * cfg.batch_size if frames == "steps" else None if frames == "all" else frames
+            read = round_steps[r] * cfg.batch_size * cfg.devices  # frames the next round's steps read
+            limit = read if frames == "steps" else None if frames == "all" else frames
             info = write_self_labels(labels, root, base, detect_fn(seg, cfg.precision), cfg.segmenter.image_size,
-                                     cfg.self_train, r, log, limit=limit)
+                                     cfg.self_train, r, log, limit=limit, videos=_train_videos(root, cfg.train_videos))
     atomic_write_bytes(out / "segmenter.pt", init.read_bytes())
     first = read_json(out / "round1" / "eval_before.json") if (out / "round1" / "eval_before.json").is_file() else None
     if "after" in rounds[-1]:

@@ -7,9 +7,10 @@ its confident detections that no motion mask covers join the motion masks as
 the next round's labels. The motion masks stay as they are: they are the only
 labels that come from outside the model.
 
-The next round's COCO file keeps every ``every``-th frame (the frames that
-were self-labelled) so that no frame teaches the segmenter that an object it
-would have found, but was not asked about, is background. Its ``info``
+The next round's COCO file keeps only the frames that were self-labelled (every
+``every``-th, at most ``limit`` of them evenly spaced over the videos) so that no
+frame teaches the segmenter that an object it would have found, but was not
+asked about, is background. Its ``info``
 records the rule: round, score threshold, overlap rule and counts; each
 annotation carries ``source``: ``motion`` or ``self``.
 """
@@ -48,16 +49,19 @@ def covered_share(mask: np.ndarray, motion: list[np.ndarray]) -> float:
 
 
 def self_labels(root: str | Path, base: dict[str, Any], detect: Detector, size: int, cfg: SelfTrainConfig,
-                round_: int, batch_size: int = 16, limit: int | None = None) -> dict[str, Any]:
+                round_: int, batch_size: int = 16, limit: int | None = None,
+                videos: list[str] | None = None) -> dict[str, Any]:
     """The next round's COCO labels: ``base``'s motion masks plus confident detections no motion mask covers.
 
     ``detect`` maps a batch of frames (B, 3, size, size) to detections (the
     segmenter in eval mode); ``base`` is the motion labels' COCO dict
     (``labels/pseudo_train.json``). ``limit``: at most that many frames, evenly
-    spaced over the videos (every ``every``-th frame first).
+    spaced over the videos (every ``every``-th frame first); ``videos``: only
+    those videos' frames (``train_videos``: the next round reads no others).
     """
     root = Path(root)
-    images = sorted(base["images"], key=lambda im: (im.get("video", ""), im.get("frame", 0), im["id"]))
+    images = [im for im in base["images"] if videos is None or im.get("video") in set(videos)]
+    images = sorted(images, key=lambda im: (im.get("video", ""), im.get("frame", 0), im["id"]))
     keep = evenly_spaced([im for im in images if im.get("frame", 0) % cfg.every == 0], limit)
     motion: dict[int, list[dict[str, Any]]] = {im["id"]: [] for im in keep}
     for a in base["annotations"]:
@@ -99,14 +103,15 @@ def self_labels(root: str | Path, base: dict[str, Any], detect: Detector, size: 
 
 
 def write_self_labels(path: Path, root: Path, base_path: Path, detect: Detector, size: int, cfg: SelfTrainConfig,
-                      round_: int, log: Callable[[str], None] = print, limit: int | None = None) -> dict[str, Any]:
+                      round_: int, log: Callable[[str], None] = print, limit: int | None = None,
+                      videos: list[str] | None = None) -> dict[str, Any]:
     """:func:`self_labels` written atomically to ``path``; an existing complete file is reused (resume)."""
     if path.is_file():
         try:
             return read_json(path)["info"]["self_training"]
         except (ValueError, KeyError):
             pass  # a file from elsewhere: made again
-    coco = self_labels(root, read_json(base_path), detect, size, cfg, round_, limit=limit)
+    coco = self_labels(root, read_json(base_path), detect, size, cfg, round_, limit=limit, videos=videos)
     atomic_write_json(path, coco, indent=None)
     info = coco["info"]["self_training"]
     log(f"{path}: round {round_ + 1} labels, {info['motion_annotations']} motion masks + {info['added']} "

@@ -98,9 +98,7 @@ class APCurve(L.Callback):
                  precision: str):
         self.path, self.root, self.every, self.size, self.precision = path, root, every, size, precision
         step = max(1, len(gt["images"]) // frames)  # as since the curve existed: a resumed curve's frames
-        images = gt["images"][::step][:frames]
-        ids = {im["id"] for im in images}
-        self.gt = {**gt, "images": images, "annotations": [a for a in gt["annotations"] if a["image_id"] in ids]}
+        self.gt = gt_subset(gt, gt["images"][::step][:frames])
         self.points: list[dict[str, Any]] = read_json(path)["points"] if path.is_file() else []
         self.spent = self.points[-1]["seconds"] if self.points else 0.0
         self.t0 = time.perf_counter()
@@ -118,6 +116,12 @@ class APCurve(L.Callback):
                             **{k: ev[k]["mask"]["AP50"] for k in ("all", "static", "moving")}})
         atomic_write_json(self.path, {"frames": len(self.gt["images"]), "metric": "mask AP50", "points": self.points})
         self.t0 += time.perf_counter() - t1  # scoring is not training time
+
+
+def gt_subset(gt: dict[str, Any], images: list[dict[str, Any]]) -> dict[str, Any]:
+    """A ground-truth COCO dict cut down to ``images`` (some of its own) and their annotations."""
+    ids = {im["id"] for im in images}
+    return {**gt, "images": images, "annotations": [a for a in gt["annotations"] if a["image_id"] in ids]}
 
 
 def _train_videos(root: Path, n: int | None) -> list[str] | None:
@@ -207,25 +211,21 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     has_gt = any(r.has_gt for r in Store(root).videos(cfg.eval_split))
     gt = ground_truth_coco(root, cfg.eval_split, every=cfg.eval_every) if has_gt else None
     if gt is not None and cfg.eval_frames:
-        images = evenly_spaced(gt["images"], cfg.eval_frames)
-        ids = {im["id"] for im in images}
-        gt = {**gt, "images": images, "annotations": [a for a in gt["annotations"] if a["image_id"] in ids]}
+        gt = gt_subset(gt, evenly_spaced(gt["images"], cfg.eval_frames))
     viz_images = _viz_images(gt, cfg.viz, cfg.seed) if gt else []
     ckpt_dir = out / "checkpoints"
     last = ckpt_dir / "last.ckpt"
     report: dict[str, Any] = {"train_images": len(train), "val_images": len(val) if val else 0}
     resuming = last.is_file()
     before_path = out / "eval_before.json"
-    if gt is not None and not before_path.is_file():
-        log(f"scoring the untrained segmenter on {len(gt['images'])} {cfg.eval_split} frames")
-        report["before"] = evaluate_detector(detect_fn(module.segmenter, cfg.precision), root, gt, size)
-        atomic_write_json(before_path, report["before"])
-    elif gt is not None:
-        report["before"] = read_json(before_path)
-        if report["before"].get("images") != len(gt["images"]):  # scored before eval_frames changed: again
-            log(f"scoring the untrained segmenter again on {len(gt['images'])} {cfg.eval_split} frames")
-            report["before"] = evaluate_detector(detect_fn(module.segmenter, cfg.precision), root, gt, size)
-            atomic_write_json(before_path, report["before"])
+    if gt is not None:
+        # Scored once and kept for a resume; again if it was scored on other frames (eval_frames changed since).
+        before = read_json(before_path) if before_path.is_file() else None
+        if before is None or before.get("images") != len(gt["images"]):
+            log(f"scoring the untrained segmenter on {len(gt['images'])} {cfg.eval_split} frames")
+            before = evaluate_detector(detect_fn(module.segmenter, cfg.precision), root, gt, size)
+            atomic_write_json(before_path, before)
+        report["before"] = before
     # Drawn now and kept on disk, so a resumed run still shows the untrained model.
     before_files = [out / "viz" / f"before_{k:02d}.png" for k in range(len(viz_images))]
     if viz_images and not all(p.is_file() for p in before_files):

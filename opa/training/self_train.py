@@ -60,7 +60,8 @@ def self_labels(root: str | Path, base: dict[str, Any], detect: Detector, size: 
     those videos' frames (``train_videos``: the next round reads no others).
     """
     root = Path(root)
-    images = [im for im in base["images"] if videos is None or im.get("video") in set(videos)]
+    wanted = None if videos is None else set(videos)
+    images = [im for im in base["images"] if wanted is None or im.get("video") in wanted]
     images = sorted(images, key=lambda im: (im.get("video", ""), im.get("frame", 0), im["id"]))
     keep = evenly_spaced([im for im in images if im.get("frame", 0) % cfg.every == 0], limit)
     motion: dict[int, list[dict[str, Any]]] = {im["id"]: [] for im in keep}

@@ -12,7 +12,8 @@ or see each other: ``mean`` feeds each entity the mean latent of the others;
 and their relative geometry (centre offset, sizes; CVP's graph over entities,
 SlotFormer's attention over slots), so a block can see what it rests on and
 what rests on it. With ``velocity`` the state also carries each entity's last
-centre motion (x^t - x^{t-1}, zero at the input frame), a second-order D.
+centre motion (x^t - x^{t-1}, zero at the input frame), a second-order D; with
+``inertia`` D's box output is a change of that motion rather than of the position.
 With ``context: masks`` D also reads what surrounds each entity (:func:`surroundings`):
 the other entity slots' masks (the top N detections, unsure ones too), each weighted by its score, in a box ``context_scale``
 times the entity's, so a block sees what it rests on even where that support is no
@@ -67,6 +68,10 @@ class DynamicsConfig:
         False, "feed D each entity's last predicted centre motion (zero at the first step), so that it can "
         "accelerate: a block falling from rest moves 1 : 3 : 5 over three steps, and a D that sees only the box "
         "and patch tends to one speed, too fast at the first step and too slow at the last")
+    inertia: bool = option(
+        False, "with velocity: an entity keeps its last centre motion unless D says otherwise (next centre = centre "
+        "+ last motion + D's output), so an untrained D extrapolates the observed motion rather than holding "
+        "still; the function D can express is the same, only where its training starts differs")
     context: Literal["none", "masks"] = option(
         "none", "what D sees around each entity besides the other entities' geometry: none (the paper); masks: "
         "the masks of the N entity slots (the top N detections, those too unsure to be entities too, each "
@@ -213,6 +218,8 @@ class Dynamics(nn.Module):
         self.cfg = cfg
         ch = cfg.feature_channels + 1  # features and mask
         self.encoder = PatchEncoder(ch if cfg.inputs == "features+mask" else 1, cfg.latent, cfg.width, cfg.reduce)
+        if cfg.inertia and not cfg.velocity:
+            raise ValueError("dynamics.inertia needs dynamics.velocity: true (it carries the last motion D is fed)")
         if cfg.context not in ("none", "masks"):
             raise ValueError(f"dynamics.context must be none or masks, got {cfg.context!r}")
         self.context = PatchEncoder(1, cfg.context_latent, 16) if cfg.context == "masks" else None
@@ -274,6 +281,8 @@ class Dynamics(nn.Module):
         if self.relational is not None:
             h = self.relational(h, pair_geometry(boxes, v).to(h.dtype), alive)
         dbox = self.to_box(h)
+        if self.cfg.inertia:
+            dbox = torch.cat([dbox[..., :2] + v, dbox[..., 2:]], -1)
         if self.hold_boxes:
             dbox = torch.zeros_like(dbox)
         if self.cfg.resize:

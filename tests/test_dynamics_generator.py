@@ -1,6 +1,7 @@
 """Dynamics D and generator G on hand-made inputs with known answers."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from opa.dynamics import Dynamics, DynamicsConfig, cxcywh_to_xyxy, xyxy_to_cxcywh
@@ -82,6 +83,22 @@ def test_a_second_order_d_moves_by_what_it_last_moved_and_a_first_order_one_igno
         assert torch.equal(dyn(boxes, feats, masks)[0], at_rest)  # no velocity given: at rest
         moving = dyn(boxes, feats, masks, velocity=falling)[0]
         assert torch.allclose(moving, at_rest) != velocity
+
+
+def test_an_untrained_d_with_inertia_carries_the_observed_motion_on_and_holds_still_when_held():
+    # dynamics.inertia: a block seen falling keeps falling until D learns otherwise; static still holds it.
+    boxes, feats, masks = _state()
+    falling = torch.tensor([0.0, 0.03]).expand(2, 3, 2)
+    for inertia in (True, False):
+        dyn = Dynamics(DynamicsConfig(feature_channels=8, velocity=True, inertia=inertia))  # to_box starts at zero
+        moved = dyn(boxes, feats, masks, velocity=falling)[0]
+        assert torch.allclose(moved[..., :2], boxes[..., :2] + (falling if inertia else 0))
+        assert torch.equal(moved[..., 2:], boxes[..., 2:])
+        assert torch.equal(dyn(boxes, feats, masks)[0], boxes)  # at rest: nothing to carry on
+        dyn.hold_boxes = True
+        assert torch.equal(dyn(boxes, feats, masks, velocity=falling)[0], boxes)
+    with pytest.raises(ValueError, match="inertia needs dynamics.velocity"):
+        Dynamics(DynamicsConfig(feature_channels=8, inertia=True))
 
 
 def test_a_mask_only_d_moves_boxes_the_same_whatever_the_features_look_like():

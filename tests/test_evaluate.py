@@ -246,8 +246,14 @@ def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs
     import opa.evaluation.run as run_mod
 
     loaded = []
-    real_load = run_mod.load_checkpoint
-    monkeypatch.setattr(run_mod, "load_checkpoint", lambda p: loaded.append(real_load(p)) or loaded[-1])
+    real_load = run_mod.load_run
+
+    def spy(p):
+        model, cfg = real_load(p)
+        loaded.append(model)
+        return model, cfg
+
+    monkeypatch.setattr(run_mod, "load_run", spy)
     rep = evaluate_run(tiny_labels, runs / "opa", ["static"], tmp_path / "s", _eval_cfg(), log=QUIET)["report"]
     assert [m.dynamics.hold_boxes for m in loaded] == [False, True]
     opa, static = rep["models"]["opa"], rep["models"]["static"]

@@ -318,6 +318,12 @@ def test_two_context_frames_train_and_evaluate(tiny_labels, segmenter_run, tmp_p
     rep = evaluate_run(tiny_labels, tmp_path / "run", ["copy-last", "static"], tmp_path / "eval",
                        EvalConfig(clips=clips, split="train", samples=1, lpips=False), log=QUIET)["report"]
     assert rep["protocol"]["context"] == 2 and "objects" in rep["models"][method]
+    # Scored on one-frame clips it is told it starts at rest, and which clips give it its frames.
+    said: list[str] = []
+    evaluate_run(tiny_labels, tmp_path / "run", ["copy-last"], tmp_path / "eval1",
+                 EvalConfig(clips=replace(clips, context=1), split="train", samples=0, lpips=False), log=said.append)
+    assert any("learnt from 2 context frames and these clips give 1" in m and "--start 3 clips.context=2" in m
+               for m in said)
     if method != "opa-oracle":
         return  # a segmenter trained for two steps finds too little to test the motion with
     assert rep["models"][method]["objects"]["matched"] > 0

@@ -20,6 +20,10 @@ precision: auto
 # and carrying the features (model.dynamics.features=carry) gives OPA 0.808 / 0.862 x copy-last own test / unseen
 # look over two seeds against this default's 0.878 / 0.814 (docs/results.md, eighth session): better on the look it
 # trained on, worse on the one it never saw, which is what counts; so unchanged.
+# model.dynamics.inertia (D changes each entity's last motion, not its position) is off: with two context frames
+# and that relational D's dynamics stage it gave 0.812 / 0.866 against 0.832 / 0.901, but this default D, which has
+# no dynamics stage, carries the detections' jitter on (0.993 / 0.840 against 0.841 / 0.822; docs/results.md, tenth
+# session).
 # share 1.0: with the segmenter frozen (model.freeze_segmenter below) a joint step sees exactly what the cache holds,
 # at 4 x a cached step's cost, so every step after caching is a cached one. Same data, segmenter and 7 minutes,
 # two seeds (docs/results.md, seventh session): OPA 347 -> 370 steps, MSE / copy-last 0.910 -> 0.889 own test and

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from opa import config as config_lib
-from opa.checkpoint import checkpoint_of, load_checkpoint, run_dir_of
+from opa.checkpoint import checkpoint_of, load_run, run_dir_of
 from opa.evaluation.ceilings import CEILINGS
 from opa.evaluation.figures import write_figures
 from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, finite_or_none, format_table
@@ -72,7 +72,7 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
         if method in CEILINGS:
             models[name], sources[name] = CEILINGS[method](), None
             continue
-        model = load_checkpoint(ckpt)
+        model, trained = load_run(ckpt)
         if method == "static":
             if not hasattr(getattr(model, "dynamics", None), "hold_boxes"):
                 raise ValueError(f"baseline static: {ckpt} is a {model.method} model, which has no dynamics D "
@@ -87,6 +87,13 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
             n += 1
         models[key], sources[key] = model, str(ckpt)
         log(f"{key}: {ckpt}")
+        if trained.clips.context > cfg.clips.context:
+            # Not an error: one input frame is the paper's protocol, and scoring a model on it is a fair question.
+            c, start = trained.clips.context, cfg.clips.start - (trained.clips.context - 1) * cfg.clips.stride
+            log(f"{key}: it learnt from {c} context frames and these clips give {cfg.clips.context}, so it sees less "
+                f"than it learnt with (OPA's entities start at rest; "
+                + (f"give --start {start} clips.context={c} for the same predicted frames)" if start >= 0 else
+                   f"these clips start too early for {c} frames before the input)"))
         if getattr(getattr(model, "cfg", None), "camera", "still") != "still" and cfg.clips.context < 2:
             log(f"{key}: its model.camera {model.cfg.camera} sees the camera's motion between two context frames "
                 f"and these clips give one, so it predicts as if the camera stood still (give --start 2 "

@@ -90,14 +90,12 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
         if trained.clips.context > cfg.clips.context:
             # Not an error: one input frame is the paper's protocol, and scoring a model on it is a fair question.
             c, start = trained.clips.context, cfg.clips.start - (trained.clips.context - 1) * cfg.clips.stride
-            log(f"{key}: it learnt from {c} context frames and these clips give {cfg.clips.context}, so it sees less "
-                f"than it learnt with (OPA's entities start at rest; "
-                + (f"give --start {start} clips.context={c} for the same predicted frames)" if start >= 0 else
-                   f"these clips start too early for {c} frames before the input)"))
-        if getattr(getattr(model, "cfg", None), "camera", "still") != "still" and cfg.clips.context < 2:
-            log(f"{key}: its model.camera {model.cfg.camera} sees the camera's motion between two context frames "
-                f"and these clips give one, so it predicts as if the camera stood still (give --start 2 "
-                f"clips.context=2)")
+            camera = getattr(getattr(model, "cfg", None), "camera", "still")
+            lost = "" if cfg.clips.context > 1 or not hasattr(model, "dynamics") else "; its entities start at rest" + (
+                f" and its model.camera {camera} predicts as if the camera stood still" if camera != "still" else "")
+            hint = (f"give --start {start} clips.context={c} for the same predicted frames" if start >= 0
+                    else f"these clips start too early for {c} frames before the input")
+            log(f"{key}: it learnt from {c} context frames and these clips give {cfg.clips.context}{lost} ({hint})")
         if name == "__main__" and model.image_size != cfg.clips.size:
             log(f"clips at the model's {model.image_size} px (not {cfg.clips.size})")
             cfg = replace(cfg, clips=replace(cfg.clips, size=model.image_size))

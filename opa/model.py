@@ -28,6 +28,7 @@ from opa.data.clips import largest_visible
 from opa.boxes import box_cover, crop, cxcywh_to_xyxy, paste, xyxy_to_cxcywh
 from opa.dynamics import Dynamics, DynamicsConfig
 from opa.generator import Generator, GeneratorConfig
+from opa import movers as movers_lib
 from opa.segmenter import Detections, Segmenter, SegmenterConfig, build_segmenter
 
 
@@ -101,6 +102,11 @@ class ModelConfig:
         "boxes in it move by H^k, D works in the input frame's coordinates (its observed velocity and L_con's "
         "targets with the camera's motion taken out) and its boxes are moved by H^k into the image. still: none "
         "(the paper); affine: rotation, scale, shift; homography: a full 3 x 3. Needs copy_from: input")
+    movers: bool = option(
+        False, "with clips.context >= 2: the objects that moved between the last two context frames, found by "
+        "the pseudo labels' flow rule (opa.movers), join the segmenter's detections where they overlap none of its "
+        "entities, with the motion the flow measured; the future frames' L_con targets include those moving since "
+        "the frame before. What the segmenter misses of what already moves is then still predicted")
     copy_from: Literal["previous", "input"] = option(
         "previous", "the frame G copies background and object pixels from at each step: previous = the previous "
         "predicted frame (Eq. 7 read literally, the paper); input = the last real frame, with the objects' boxes "
@@ -131,6 +137,9 @@ class Entities:
     velocity: torch.Tensor | None = None  # (B, N, 2) centres' last motion; None at the input frame (at rest)
     # (B, N, R, R): the masks G draws, at generator.mask_size when it is not P; None: ``masks``.
     shapes: torch.Tensor | None = None
+    # (B, N, 2): the centres' motion since the frame before as the flow measured it (model.movers, normalised);
+    # None: not measured (NaN rows: likewise).
+    seen: torch.Tensor | None = None
 
     @property
     def drawn(self) -> torch.Tensor:
@@ -151,17 +160,24 @@ class FrameObjects:
     masks: torch.Tensor  # (B, T, D, R, R) probabilities, R = max(patch, generator.mask_size)
     feats: torch.Tensor  # (B, T, D, C, P, P)
     count: torch.Tensor  # (B, T) slots in use
+    # model.movers: (B, T, D, 2) px since the frame before as the flow measured it, and (B, T, D) the rows found
+    # by their motion (opa.movers); None without.
+    motion: torch.Tensor | None = None
+    by_motion: torch.Tensor | None = None
 
     def since(self, t: int) -> "FrameObjects":
         """The objects of clip frames t, t+1, ... (the input frame on, for clips with earlier context frames)."""
         return FrameObjects(self.boxes[:, t:], self.scores[:, t:], self.masks[:, t:], self.feats[:, t:],
-                            self.count[:, t:])
+                            self.count[:, t:], None if self.motion is None else self.motion[:, t:],
+                            None if self.by_motion is None else self.by_motion[:, t:])
 
     def detections(self, t: int) -> list[Detections]:
         """Clip frame ``t``'s objects as the segmenter's :class:`Detections`, one per clip; features as stored
         (float16 from a cache: the consumers convert the rows they take, not every slot)."""
         return [Detections(boxes=self.boxes[b, t, :n], scores=self.scores[b, t, :n], masks=self.masks[b, t, :n],
-                           features=self.feats[b, t, :n])
+                           features=self.feats[b, t, :n],
+                           motion=None if self.motion is None else self.motion[b, t, :n],
+                           by_motion=None if self.by_motion is None else self.by_motion[b, t, :n])
                 for b, n in enumerate(self.count[:, t].tolist())]
 
 
@@ -192,6 +208,9 @@ def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: 
     shapes = ref.new_zeros(b, n, shape, shape, dtype=torch.float32) if shape and shape != patch else None
     valid = torch.zeros(b, n, dtype=torch.bool, device=ref.device)
     scores = ref.new_zeros(b, n, dtype=torch.float32)
+    seen = None
+    if any(d.motion is not None for d in dets):
+        seen = torch.full((b, n, 2), float("nan"), device=ref.device)
     for i, d in enumerate(dets):
         order = torch.argsort(d.scores.detach(), descending=True)[:n]
         k = len(order)
@@ -204,7 +223,9 @@ def select_entities(dets: Sequence[Detections], n: int, image_size: int, patch: 
             shapes[i, :k] = patch_mask(d.masks[order], shape).float()
         valid[i, :k] = d.scores[order].detach() >= min_score
         scores[i, :k] = d.scores[order].detach().float()
-    return Entities(boxes, feats, masks, valid, scores, shapes=shapes)
+        if seen is not None and d.motion is not None:
+            seen[i, :k] = d.motion[order].float().to(ref.device) / image_size
+    return Entities(boxes, feats, masks, valid, scores, shapes=shapes, seen=seen)
 
 
 def _gt_at(gt: dict[str, torch.Tensor], t: int, n: int, image_size: int, order: torch.Tensor | None = None
@@ -331,16 +352,27 @@ class OPA(nn.Module):
         m = self.cfg.generator.mask_size
         return 0 if m == self.cfg.dynamics.patch_size else m
 
-    def encode(self, image: torch.Tensor, targets: list[dict[str, torch.Tensor]] | None = None
-               ) -> tuple[Entities, dict[str, torch.Tensor]]:
-        """Entities of the input frame I^t, and L_seg on its pseudo labels when ``targets`` are given."""
+    def encode(self, image: torch.Tensor, targets: list[dict[str, torch.Tensor]] | None = None,
+               before: torch.Tensor | None = None) -> tuple[Entities, dict[str, torch.Tensor]]:
+        """Entities of the input frame I^t, and L_seg on its pseudo labels when ``targets`` are given; with
+        model.movers and the frame ``before`` it, what moved since joins them (:meth:`with_movers`)."""
         seg_losses: dict[str, torch.Tensor] = {}
         if targets is not None and not self.cfg.freeze_segmenter:
             dets, seg_losses = self.segmenter.detect_and_losses(image, targets)
         else:  # a frozen segmenter is in eval mode whatever the model's (OPA.train)
             with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.freeze_segmenter):
                 dets = self.segmenter.detect(image)
+        if before is not None:
+            dets = self.with_movers(dets, before, image)
         return self._entities_of(dets), seg_losses
+
+    def with_movers(self, dets: Sequence[Detections], before: torch.Tensor, images: torch.Tensor
+                    ) -> list[Detections]:
+        """``dets`` of ``images`` (B, 3, S, S) with the objects that moved since ``before`` (model.movers; as
+        they are without it)."""
+        if not self.cfg.movers or self.oracle:
+            return list(dets)
+        return movers_lib.with_movers(self.segmenter, dets, before, images, self.cfg.entities, self.cfg.min_score)
 
     def _entities_of(self, dets: Sequence[Detections]) -> Entities:
         """:func:`select_entities` with this model's N, size, patch and ``min_score``."""
@@ -431,7 +463,7 @@ class OPA(nn.Module):
             state, order = self.encode_gt(image, gt, c0)
             earlier = self.encode_gt(history[:, -1], gt, c0 - 1, order)[0] if c0 else None
         else:
-            (state, _), order = self.encode(image), None
+            (state, _), order = self.encode(image, before=history[:, -1] if c0 else None), None
             earlier = self._earlier_entities(history[:, -1]) if c0 else None
         hom = None
         if earlier is not None:
@@ -488,19 +520,24 @@ class OPA(nn.Module):
 
         The oracle's entities (``order`` given) are the same objects in both frames; the
         segmenter's are associated one to one by centroid (Hungarian, no pair farther
-        apart than ``velocity_gate``). An entity with no partner starts at rest.
+        apart than ``velocity_gate``). An entity with no partner starts at rest. With model.movers
+        (``state.seen``) each starts with the motion the flow measured instead.
         """
         motion = state.boxes[..., :2] - earlier.boxes[..., :2]
         if order is not None:
             velocity = torch.where((state.valid & earlier.valid)[..., None], motion, torch.zeros_like(motion))
         else:
             velocity = torch.zeros_like(motion)
+            seen = None if state.seen is None else torch.isfinite(state.seen).all(-1)
             for i in range(state.boxes.shape[0]):
                 kept = torch.nonzero(earlier.valid[i]).flatten()
-                idx = associate(state.boxes[i, :, :2], state.valid[i], earlier.boxes[i, kept, :2], "hungarian",
+                free = state.valid[i] if seen is None else state.valid[i] & ~seen[i]
+                idx = associate(state.boxes[i, :, :2], free, earlier.boxes[i, kept, :2], "hungarian",
                                 self.cfg.velocity_gate)
                 ok = idx >= 0
                 velocity[i, ok] = state.boxes[i, ok, :2] - earlier.boxes[i, kept[idx[ok]], :2]
+            if seen is not None:
+                velocity = torch.where(seen[..., None], state.seen.to(velocity), velocity)
         return replace(state, velocity=velocity.detach().float())
 
     def _roll(self, image: torch.Tensor, state: Entities, steps: int,
@@ -598,14 +635,18 @@ class OPA(nn.Module):
                 return self._oracle_targets(frames[:, c0 + k], gt, c0 + k, order)
             targets_at = self._in_camera(oracle_at, cams)
         else:
-            state, seg = self.encode(frames[:, c0], targets[c0] if use_seg else None)
+            state, seg = self.encode(frames[:, c0], targets[c0] if use_seg else None,
+                                     before=frames[:, c0 - 1] if c0 else None)
             hom = None
             if c0:
                 state, hom = self._start(state, self._earlier_entities(frames[:, c0 - 1]), frames[:, c0 - 1],
                                          frames[:, c0])
             cams = self._cams(hom, k_steps)
-            # The real future frames' detections only pick targets: one batched pass, no gradient.
+            # The real future frames' detections only pick targets: one batched pass, no gradient; with
+            # model.movers each with what moved since the frame before (as a stage-1 cache holds them).
             future = self.segmenter.detect_targets(frames[:, context:].flatten(0, 1)) if k_steps else []
+            if k_steps:
+                future = self.with_movers(future, frames[:, c0:-1].flatten(0, 1), frames[:, context:].flatten(0, 1))
 
             def found_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
                 return self._future_targets([future[i * k_steps + (k - 1)] for i in range(b)], pred)
@@ -718,8 +759,11 @@ class OPA(nn.Module):
         t = context - 1
         order = None
         if not self.oracle:
-            state = self._entities_of(objects.detections(t))
-            earlier = self._entities_of(objects.detections(t - 1)) if t else None
+            # What a cache found by motion in the input frame (model.movers) is an entity only where a rollout
+            # sees the frame before it too (context > 1); the frame before's own count only as :meth:`rollout`'s.
+            now = objects.detections(t)
+            state = self._entities_of(now if t else [movers_lib.without_movers(d) for d in now])
+            earlier = self._entities_of([movers_lib.without_movers(d) for d in objects.detections(t - 1)]) if t else None
         else:
             valid = torch.arange(objects.boxes.shape[2], device=objects.boxes.device)[None] < objects.count[:, :1]
             order = largest_visible({"boxes": objects.boxes, "visible": objects.scores > 0, "valid": valid},

@@ -14,6 +14,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from opa import config as config_lib
+from opa import movers
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
 from opa.io import read_json
 from opa.model import OPA
@@ -70,6 +71,34 @@ def test_cached_rollout_equals_the_live_segmenter(tiny_labels, segmenter_run, tm
         assert torch.allclose(w["boxes"], g["boxes"], atol=1e-4)
         # Features are stored in float16: the frames agree to well under one grey level.
         assert (w["I_hat"] - g["I_hat"]).abs().max() < 2e-3
+
+
+def test_with_movers_the_cache_holds_what_the_live_model_finds_by_motion(tiny_labels, segmenter_run, tmp_path):
+    """model.movers at two context frames: the cache's rows of what moved are the ones the live model finds,
+    so stage 1 trains on the entities (and their measured motion) that evaluation's rollout will have."""
+    model = _model(segmenter_run, False, "model.movers=true", "model.min_score=0.9", "model.dynamics.velocity=true",
+                   "model.generator.appearance=warp", "model.copy_from=input")
+    clips = ClipConfig(size=64, start=2, stride=1, context=2, horizon=2)
+    folder = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=1, batch_size=3), log=QUIET)
+    ds = CachedClips(folder, "train", clips)
+    cached = next(iter(DataLoader(ds, batch_size=len(ds))))
+    objects = frame_objects(cached)
+    assert objects.by_motion is not None and objects.by_motion[:, 1].any(), "nothing found by motion"
+    live = collate_clips([ClipDataset(tiny_labels, "train", clips)[i] for i in range(len(ds))])
+    assert torch.equal(cached["frames"], live["frames"])
+    with torch.no_grad():
+        want = model.rollout(live["frames"][:, 1], 2, history=live["frames"][:, :1])
+        got = model.cached_rollout(cached["frames"][:, 1], objects, 2, context=2)
+        state, _, _ = model._cached_entities(objects, 2)
+    assert state.seen is not None and state.seen[state.valid].abs().sum() > 0
+    for w, g in zip(want, got):
+        assert torch.equal(w["valid"], g["valid"])
+        assert torch.allclose(w["boxes"], g["boxes"], atol=1e-4)
+    # One context frame: what the cache found by motion in the input frame is no entity (a rollout has no
+    # frame before it to find it in).
+    one = model._cached_entities(objects.since(1), 1)[0]
+    alone = model._entities_of([movers.without_movers(d) for d in objects.since(1).detections(0)])
+    assert torch.equal(one.boxes, alone.boxes) and torch.equal(one.valid, alone.valid)
 
 
 def test_bf16_cache_holds_close_detections_under_its_own_key(tiny_labels, segmenter_run, tmp_path):

@@ -16,6 +16,9 @@ Layout of ``RUN/cache/<key>/``::
     count.npy     (F,) int16            objects in use per frame
     masks.npy     (F, D, R, R) float16  m_seg at R = max(patch, generator.mask_size)
     feats.npy     (F, D, C, P, P) float16  f_seg (RoIAlign features)
+    motion.npy    (F, D, 2) float32     model.movers only: each object's motion since the cached frame before,
+                                        px, as the flow measured it (opa.movers)
+    by_motion.npy (F, D) bool           model.movers only: the rows found by their motion
 
 ``key`` hashes the segmenter's weights and settings, the dataset's manifest
 and the cache's own settings, so a changed segmenter (stage 2 trains it) is
@@ -56,6 +59,7 @@ from opa.precision import bf16_native
 from opa.run_config import CacheConfig  # the settings live with the run configs (``staged.cache``)
 
 _ARRAYS = ("frames", "boxes", "scores", "count", "masks", "feats")
+_OPTIONAL = ("motion", "by_motion")  # only in the caches of models that need them
 
 
 def _frames_key(clips: ClipConfig) -> dict[str, Any]:
@@ -81,6 +85,8 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
         settings["bf16"] = True
     if model.mask_resolution != model.cfg.dynamics.patch_size:  # likewise: masks kept finer than the patch
         settings["masks"] = model.mask_resolution
+    if _movers(model):  # which movers are kept depends on the entities' min_score
+        settings["movers"] = {"min_score": model.cfg.min_score, "limit": model.cfg.entities}
     if clips is not None:
         settings["clips"] = {split: [_frames_key(c) for c in cs] for split, cs in sorted(clips.items())}
     h.update(json.dumps(settings, sort_keys=True).encode())
@@ -108,19 +114,35 @@ def cache_order(videos: list[store.VideoRecord], splits: tuple[str, ...]) -> lis
     return sorted(videos, key=rank)
 
 
+def _movers(model: OPA) -> bool:
+    return bool(model.cfg.movers) and not model.oracle
+
+
+def _slots(model: OPA) -> int:
+    """Rows per cached frame of the segmenter's detections, and with model.movers room for its movers."""
+    return model.cfg.segmenter.detections_per_image + (model.cfg.entities if _movers(model) else 0)
+
+
 @torch.no_grad()
 def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | None, slots: int, res: int,
-             bf16: bool = False) -> list[tuple[np.ndarray, ...]]:
+             bf16: bool = False, before: torch.Tensor | None = None) -> list[tuple[np.ndarray, ...]]:
     """Per frame: boxes, scores, masks (at ``res``), feats (numpy) of its detections or, for the oracle, its
-    ground truth."""
+    ground truth; with model.movers and ``before`` (each image's frame before; the image itself where there
+    is none) what moved joins them, and each row has two more: its motion since then, and whether it was
+    found by it."""
     out = []
     if gt is None:
         with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=bf16):
             dets = model.segmenter.detect(images)
+            if before is not None:
+                dets = model.with_movers(dets, before, images)
         for d in dets:
             n = min(len(d), slots)
-            out.append((d.boxes[:n].float().numpy(), d.scores[:n].float().numpy(),
-                        patch_mask(d.masks[:n].float(), res).numpy(), d.features[:n].float().numpy()))
+            row = (d.boxes[:n].float().numpy(), d.scores[:n].float().numpy(),
+                   patch_mask(d.masks[:n].float(), res).numpy(), d.features[:n].float().numpy())
+            if before is not None:
+                row += (d.motion[:n].float().numpy(), d.by_motion[:n].numpy())
+            out.append(row)
         return out
     # The oracle's entities are the ground-truth objects, one fixed slot each (encode_gt on every object).
     t, o = gt["visible"].shape
@@ -175,7 +197,14 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
     oracle = model.oracle
     if oracle and not all(rec.has_gt for rec in videos):
         raise ValueError(f"{root}: opa-oracle needs ground truth, and some videos have none")
-    slots = max(rec.num_objects for rec in videos) if oracle else model.cfg.segmenter.detections_per_image
+    slots = max(rec.num_objects for rec in videos) if oracle else _slots(model)
+    movers = _movers(model)
+    if movers and clips is not None:
+        strides = {c.stride for cs in clips.values() for c in cs}
+        if strides != {cfg.every}:
+            raise ValueError(f"model.movers: the cache finds what moved between frames {cfg.every} apart "
+                             f"(staged.cache.every) and the clips read frames {sorted(strides)} apart; set "
+                             f"staged.cache.every to the clips' stride")
     index: dict[str, Any] = {"key": key, "data": str(root.resolve()), "oracle": oracle, "every": cfg.every,
                              "size": size, "patch": patch, "masks": res, "slots": slots, "videos": [],
                              "complete": False}
@@ -188,6 +217,9 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
               "scores": ((row, slots), np.float32), "count": ((row,), np.int16),
               "masks": ((row, slots, res, res), np.float16),
               "feats": ((row, slots, channels, patch, patch), np.float16)}
+    if movers:
+        shapes["motion"] = ((row, slots, 2), np.float32)
+        shapes["by_motion"] = ((row, slots), np.bool_)
     progress_path = folder / "progress.json"
     done = read_json(progress_path)["videos_done"] if progress_path.is_file() else 0
     mode = "r+" if done else "w+"
@@ -206,14 +238,21 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
                 images = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)
                 r0 = entry["row"]
                 arrays["frames"][r0:r0 + len(frames)] = frames
+                # model.movers: each frame's frame before is the cached one ``every`` before it (a first frame:
+                # itself, so nothing moved).
+                fs = entry["frames"]
+                prev = [i - 1 if i and fs[i] - fs[i - 1] == cfg.every else i for i in range(len(fs))]
                 for c0 in range(0, len(frames), cfg.batch_size):
                     sub = None if gt is None else {k: v[c0:c0 + cfg.batch_size] for k, v in gt.items() if k != "ids"}
-                    found = _objects(model, images[c0:c0 + cfg.batch_size], sub, slots, res, cfg.bf16)
-                    for i, (boxes, scores, masks, feats) in enumerate(found):
+                    before = images[prev[c0:c0 + cfg.batch_size]] if movers else None
+                    found = _objects(model, images[c0:c0 + cfg.batch_size], sub, slots, res, cfg.bf16, before)
+                    for i, (boxes, scores, masks, feats, *moved) in enumerate(found):
                         r, n = r0 + c0 + i, len(boxes)
                         arrays["count"][r] = n
                         arrays["boxes"][r, :n], arrays["scores"][r, :n] = boxes, scores
                         arrays["masks"][r, :n], arrays["feats"][r, :n] = masks, feats
+                        if movers:
+                            arrays["motion"][r, :n], arrays["by_motion"][r, :n] = moved
                     bar.update(len(found))
                 for a in arrays.values():
                     a.flush()
@@ -267,8 +306,8 @@ class CachedClips(Dataset):
         self.cfg, self.seed, self.epoch, self.flip = cfg, seed, 0, flip
         self.size = int(index["size"])
         skipped = {name for name, kept in (("frames", frames), ("feats", features)) if not kept}
-        self.arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS
-                       if name not in skipped}
+        self.arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS + _OPTIONAL
+                       if name not in skipped and (name in _ARRAYS or (folder / f"{name}.npy").is_file())}
         self.patch = int(index["patch"])
         self.items: list[tuple[str, dict[int, int], list[int]]] = []
         # In the dataset's (name) order, as ClipDataset lists them, whatever order they were cached in.
@@ -299,6 +338,9 @@ class CachedClips(Dataset):
                                                              dtype=torch.float16)
         item = {"video": name, "indices": torch.tensor(clip_indices(start, self.cfg)), "boxes": a["boxes"],
                 "scores": a["scores"], "count": a["count"].long(), "masks": a["masks"], "feats": feats}
+        for name in _OPTIONAL:
+            if name in a:
+                item[name] = a[name]
         if "frames" in a:
             item["frames"] = a["frames"].permute(0, 3, 1, 2).float().div_(255.0)
         # Drawn per (epoch, index), as the start is: within an epoch a clip is mirrored every time or never.
@@ -313,19 +355,23 @@ class CachedClips(Dataset):
         boxes[..., 0] = torch.where(used, self.size - item["boxes"][..., 2], boxes[..., 0])
         boxes[..., 2] = torch.where(used, self.size - item["boxes"][..., 0], boxes[..., 2])
         out = {**item, "boxes": boxes, "masks": item["masks"].flip(-1), "feats": item["feats"].flip(-1)}
+        if "motion" in item:
+            out["motion"] = item["motion"] * item["motion"].new_tensor([-1.0, 1.0])
         if "frames" in item:
             out["frames"] = item["frames"].flip(-1)
         return out
 
 
 def find_objects(model: OPA, clips: torch.Tensor) -> FrameObjects:
-    """What a cache would hold for clips (B, T, 3, S, S) of the segmenter's detections, without a cache."""
+    """What a cache would hold for clips (B, T, 3, S, S) of the segmenter's detections, without a cache (with
+    model.movers, what moved since each clip frame's frame before, the clips' frames a cache's frames apart)."""
     b, t = clips.shape[:2]
-    slots = model.cfg.segmenter.detections_per_image
+    slots = _slots(model)
+    before = torch.cat([clips[:, :1], clips[:, :-1]], 1).flatten(0, 1) if _movers(model) else None
     was_training = model.training
     model.eval()
     try:
-        found = _objects(model, clips.flatten(0, 1), None, slots, model.mask_resolution)
+        found = _objects(model, clips.flatten(0, 1), None, slots, model.mask_resolution, before=before)
     finally:
         model.train(was_training)
 
@@ -337,10 +383,13 @@ def find_objects(model: OPA, clips: torch.Tensor) -> FrameObjects:
         return out.view(b, t, slots, *out.shape[2:])
 
     count = torch.tensor([len(f[0]) for f in found]).view(b, t)
-    return FrameObjects(boxes=padded(0), scores=padded(1), masks=padded(2), feats=padded(3).half(), count=count)
+    moved = (padded(4), padded(5)) if before is not None else (None, None)
+    return FrameObjects(boxes=padded(0), scores=padded(1), masks=padded(2), feats=padded(3).half(), count=count,
+                        motion=moved[0], by_motion=moved[1])
 
 
 def frame_objects(batch: dict[str, Any]) -> FrameObjects:
     """A collated batch of :class:`CachedClips` items as the model's :class:`FrameObjects`."""
     return FrameObjects(boxes=batch["boxes"], scores=batch["scores"], masks=batch["masks"].float(),
-                        feats=batch["feats"], count=batch["count"])
+                        feats=batch["feats"], count=batch["count"], motion=batch.get("motion"),
+                        by_motion=batch.get("by_motion"))

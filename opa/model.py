@@ -121,6 +121,10 @@ class ModelConfig:
         if self.camera != "still" and self.copy_from != "input":
             raise ValueError("camera moves the input frame by the camera's motion at each step, so it needs "
                              "copy_from: input (set model.copy_from=input or model.camera=still)")
+        if self.movers and self.camera != "still":
+            raise ValueError("movers measure each object's motion in the image, the camera's motion with it, and "
+                             "model.camera takes the camera's out of the entities' motion: set model.movers=false or "
+                             "model.camera=still")
         if self.fit_motion and not self.motion_grid:
             raise ValueError("fit_motion needs at least one scale in motion_grid")
 

@@ -55,6 +55,21 @@ def test_the_cpu_configs_agree_with_each_other():
     assert cpu.model.segmenter == seg_cpu.segmenter  # OPA's segmenter is the one pre-training trains
 
 
+def test_the_two_context_frame_preset_is_the_cpu_config_with_only_what_two_frames_need():
+    two = config_lib.to_dict(config_lib.load(TrainConfig, "cpu-context2.yaml"))
+    cpu = config_lib.to_dict(config_lib.load(TrainConfig, "cpu.yaml"))
+    assert _differ(two, cpu) == {"clips.context", "val_clips.context", "val_clips.start", "model.movers",
+                                 "model.dynamics.velocity", "model.dynamics.inertia"}
+    # the input frame (and so the predicted frames 6, 8, 10) stays the one-frame preset's
+    v = two["val_clips"]
+    assert v["start"] + (v["context"] - 1) * v["stride"] == cpu["val_clips"]["start"] == 4
+
+
+def test_movers_with_a_moving_camera_is_refused():
+    with pytest.raises(ValueError, match="model.movers=false or model.camera=still"):
+        config_lib.load(TrainConfig, "cpu-context2.yaml", ["model.camera=affine", "model.copy_from=input"])
+
+
 def test_the_quickstart_file_is_the_quickstarts_defaults():
     assert config_lib.load(QuickstartConfig, ROOT / "configs" / "quickstart.yaml") == QuickstartConfig()
 

@@ -374,9 +374,20 @@ class OPA(nn.Module):
                     ) -> list[Detections]:
         """``dets`` of ``images`` (B, 3, S, S) with the objects that moved since ``before`` (model.movers; as
         they are without it)."""
-        if not self.cfg.movers or self.oracle:
+        if not self._movers:
             return list(dets)
         return movers_lib.with_movers(self.segmenter, dets, before, images, self.cfg.entities, self.cfg.min_score)
+
+    @property
+    def _movers(self) -> bool:
+        return self.cfg.movers and not self.oracle
+
+    @staticmethod
+    def _measured(state: Entities) -> Entities:
+        """model.movers: each entity starts with the motion the flow measured (``state.seen``), in place of
+        :meth:`observe_velocity`'s association with the frame before (padding slots at rest)."""
+        assert state.seen is not None, "model.movers: the entities carry no measured motion"
+        return replace(state, velocity=torch.nan_to_num(state.seen, nan=0.0).detach().float())
 
     def _entities_of(self, dets: Sequence[Detections]) -> Entities:
         """:func:`select_entities` with this model's N, size, patch and ``min_score``."""
@@ -468,7 +479,10 @@ class OPA(nn.Module):
             earlier = self.encode_gt(history[:, -1], gt, c0 - 1, order)[0] if c0 else None
         else:
             (state, _), order = self.encode(image, before=history[:, -1] if c0 else None), None
-            earlier = self._earlier_entities(history[:, -1]) if c0 else None
+            # With movers the flow gives every entity its motion: the frame before needs no segmenter pass.
+            earlier = self._earlier_entities(history[:, -1]) if c0 and not self._movers else None
+            if c0 and self._movers:
+                state = self._measured(state)
         hom = None
         if earlier is not None:
             state, hom = self._start(state, earlier, history[:, -1], image, order)
@@ -524,24 +538,20 @@ class OPA(nn.Module):
 
         The oracle's entities (``order`` given) are the same objects in both frames; the
         segmenter's are associated one to one by centroid (Hungarian, no pair farther
-        apart than ``velocity_gate``). An entity with no partner starts at rest. With model.movers
-        (``state.seen``) each starts with the motion the flow measured instead.
+        apart than ``velocity_gate``). An entity with no partner starts at rest. (With model.movers
+        the flow's measured motion stands in for this: :meth:`_measured`.)
         """
         motion = state.boxes[..., :2] - earlier.boxes[..., :2]
         if order is not None:
             velocity = torch.where((state.valid & earlier.valid)[..., None], motion, torch.zeros_like(motion))
         else:
             velocity = torch.zeros_like(motion)
-            seen = None if state.seen is None else torch.isfinite(state.seen).all(-1)
             for i in range(state.boxes.shape[0]):
                 kept = torch.nonzero(earlier.valid[i]).flatten()
-                free = state.valid[i] if seen is None else state.valid[i] & ~seen[i]
-                idx = associate(state.boxes[i, :, :2], free, earlier.boxes[i, kept, :2], "hungarian",
+                idx = associate(state.boxes[i, :, :2], state.valid[i], earlier.boxes[i, kept, :2], "hungarian",
                                 self.cfg.velocity_gate)
                 ok = idx >= 0
                 velocity[i, ok] = state.boxes[i, ok, :2] - earlier.boxes[i, kept[idx[ok]], :2]
-            if seen is not None:
-                velocity = torch.where(seen[..., None], state.seen.to(velocity), velocity)
         return replace(state, velocity=velocity.detach().float())
 
     def _roll(self, image: torch.Tensor, state: Entities, steps: int,
@@ -642,7 +652,9 @@ class OPA(nn.Module):
             state, seg = self.encode(frames[:, c0], targets[c0] if use_seg else None,
                                      before=frames[:, c0 - 1] if c0 else None)
             hom = None
-            if c0:
+            if c0 and self._movers:
+                state = self._measured(state)
+            elif c0:
                 state, hom = self._start(state, self._earlier_entities(frames[:, c0 - 1]), frames[:, c0 - 1],
                                          frames[:, c0])
             cams = self._cams(hom, k_steps)
@@ -764,10 +776,12 @@ class OPA(nn.Module):
         order = None
         if not self.oracle:
             # What a cache found by motion in the input frame (model.movers) is an entity only where a rollout
-            # sees the frame before it too (context > 1); the frame before's own count only as :meth:`rollout`'s.
+            # sees the frame before it too (context > 1), and then the motion it measured is every entity's.
             now = objects.detections(t)
-            state = self._entities_of(now if t else [movers_lib.without_movers(d) for d in now])
-            earlier = self._entities_of([movers_lib.without_movers(d) for d in objects.detections(t - 1)]) if t else None
+            if self._movers and t:
+                return self._measured(self._entities_of(now)), None, None
+            state = self._entities_of([movers_lib.without_movers(d) for d in now])
+            earlier = self._entities_of(objects.detections(t - 1)) if t else None
         else:
             valid = torch.arange(objects.boxes.shape[2], device=objects.boxes.device)[None] < objects.count[:, :1]
             order = largest_visible({"boxes": objects.boxes, "visible": objects.scores > 0, "valid": valid},

@@ -95,7 +95,7 @@ def test_with_movers_an_untrained_opa_predicts_the_square_its_segmenter_misses_f
         x0, y0, x1, y1 = (np.array(SQUARE) + np.array(SHIFT * 2))
         box = state.boxes[0, i] * SIZE
         assert torch.allclose(box, torch.tensor([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0]).float(), atol=1.5)
-        start = with_movers.observe_velocity(state, with_movers._earlier_entities(before))
+        start = with_movers._measured(state)  # what rollout starts the entities with
         assert torch.allclose(start.velocity[0, i] * SIZE, torch.tensor(SHIFT).float(), atol=0.75)
         # The rollout carries it as an entity (boxes, masks, drawn by G); without movers nothing is.
         out = with_movers.rollout(image, 1, history=before[:, None])[0]

@@ -55,11 +55,16 @@ def test_the_cpu_configs_agree_with_each_other():
     assert cpu.model.segmenter == seg_cpu.segmenter  # OPA's segmenter is the one pre-training trains
 
 
-def test_the_two_context_frame_preset_is_the_cpu_config_with_only_what_two_frames_need():
+def test_the_two_context_frame_preset_is_the_cpu_config_with_two_frames_and_the_relational_d():
     two = config_lib.to_dict(config_lib.load(TrainConfig, "cpu-context2.yaml"))
     cpu = config_lib.to_dict(config_lib.load(TrainConfig, "cpu.yaml"))
-    assert _differ(two, cpu) == {"clips.context", "val_clips.context", "val_clips.start", "model.movers",
-                                 "model.dynamics.velocity", "model.dynamics.inertia"}
+    frames = {"clips.context", "val_clips.context", "val_clips.start", "model.movers", "model.dynamics.velocity",
+              "model.dynamics.inertia"}
+    # and the relational D with its dynamics stage, measured best with two frames on both kinds of CPU
+    relational = {"model.dynamics.interaction", "model.dynamics.reduce", "model.dynamics.width",
+                  "model.dynamics.inputs", "model.dynamics.features", "model.loss.pred_trains_dynamics",
+                  "model.loss.box_loss", "model.loss.con_box", "staged.dynamics_share"}
+    assert _differ(two, cpu) == frames | relational
     # the input frame (and so the predicted frames 6, 8, 10) stays the one-frame preset's
     v = two["val_clips"]
     assert v["start"] + (v["context"] - 1) * v["stride"] == cpu["val_clips"]["start"] == 4

@@ -1,12 +1,23 @@
 # configs/cpu.yaml with two context frames (frames 2 and 4 in, 6, 8, 10 predicted, as `opa evaluate --start 2
 # clips.context=2` scores them): D is told each entity's motion (velocity), what already moves between the two
-# frames is found by the flow and joins the segmenter's entities with its measured motion (model.movers), and D
-# changes that motion rather than the position (inertia), so it carries a fall on. On the quickstart's data and
-# segmenter, 7 minutes, three seeds: 0.839 / 0.765 x copy-last own test / unseen look, step 1 0.80 / 0.74, against
-# 0.907 / 0.783 and 0.93 / 0.90 for cpu.yaml with two context frames alone (docs/results.md, eleventh session).
+# frames is found by the flow and joins the segmenter's entities with its measured motion (model.movers), D
+# changes that motion rather than the position (inertia), so it carries a fall on, and D is the relational,
+# look-blind one (attention over the entities, masks only, features carried) that first learns alone on the
+# cached detections for half the budget (staged.dynamics_share) with an L1 box term.
+# Why the relational D: measured on two CPUs, 7 minutes, the quickstart's data and segmenter (docs/results.md,
+# eleventh and twelfth sessions), x copy-last own test / unseen look:
+#   slow float32 host (~240 stage-1 steps): this file 0.814 / 0.796 (2 seeds); the default D with movers and
+#     inertia 0.839 / 0.765 (3 seeds); cpu.yaml at two frames alone 0.907 / 0.783 (3 seeds)
+#   AVX512-BF16 host (~900 stage-1 steps): this file 0.747 / 0.712; the default D with movers and inertia
+#     0.837 / 0.729; cpu.yaml at two frames alone 0.783 / 0.682 (2 seeds each)
+# The default D's variant gains with few steps and loses with many; this one is the best on the own look on both
+# and within 0.03 of the best on the unseen look on both.
 include: cpu.yaml
 clips: {context: 2}
 val_clips: {context: 2, start: 2}
+staged: {dynamics_share: 0.5}
 model:
   movers: true
-  dynamics: {velocity: true, inertia: true}
+  dynamics: {velocity: true, inertia: true, interaction: attention, reduce: 32, width: 32, inputs: mask,
+             features: carry}
+  loss: {pred_trains_dynamics: false, box_loss: l1, con_box: 3.0}

@@ -8,8 +8,8 @@
 # eleventh and twelfth sessions), x copy-last own test / unseen look:
 #   slow float32 host (~240 stage-1 steps): this file 0.814 / 0.796 (2 seeds); the default D with movers and
 #     inertia 0.839 / 0.765 (3 seeds); cpu.yaml at two frames alone 0.907 / 0.783 (3 seeds)
-#   AVX512-BF16 host (~900 stage-1 steps): this file 0.747 / 0.712; the default D with movers and inertia
-#     0.837 / 0.729; cpu.yaml at two frames alone 0.783 / 0.682 (2 seeds each)
+#   AVX512-BF16 host (~900 stage-1 steps): this file 0.729 / 0.705 (3 seeds); the default D with movers and
+#     inertia 0.837 / 0.729 (2 seeds); cpu.yaml at two frames alone 0.772 / 0.697 (3 seeds)
 # The default D's variant gains with few steps and loses with many; this one is the best on the own look on both
 # and within 0.03 of the best on the unseen look on both.
 include: cpu.yaml

@@ -11,7 +11,7 @@
 #   AVX512-BF16 host (~900 stage-1 steps): this file 0.729 / 0.705 (3 seeds); the default D with movers and
 #     inertia 0.837 / 0.729 (2 seeds); cpu.yaml at two frames alone 0.772 / 0.697 (3 seeds)
 # The default D's variant gains with few steps and loses with many; this one is the best on the own look on both
-# and within 0.03 of the best on the unseen look on both.
+# and within 0.035 of the best on the unseen look on both.
 include: cpu.yaml
 clips: {context: 2}
 val_clips: {context: 2, start: 2}

@@ -215,7 +215,7 @@ class Generator(nn.Module):
 
     def forward(self, image: torch.Tensor, seg_boxes: torch.Tensor, seg_masks: torch.Tensor,
                 dyn_boxes: torch.Tensor, dyn_feats: torch.Tensor, dyn_masks: torch.Tensor,
-                valid: torch.Tensor) -> dict[str, Any]:
+                valid: torch.Tensor, held: torch.Tensor | None = None) -> dict[str, Any]:
         """image I^t (B, 3, H, W); boxes (B, N, 4) normalised cxcywh; masks (B, N, P, P); feats (B, N, C, P, P);
         ``seg_masks`` at any resolution (generator.mask_size).
 
@@ -225,7 +225,10 @@ class Generator(nn.Module):
         With the ``warp`` appearance each object and its mask move from x_seg to x_dyn by one
         resampling of ``image`` (plus F's correction), M_synth is what the objects leave that
         no object covers, M_seg - M_dyn, and I_un = I + sum_i w_i (O_i - I) + M_synth (fill - I),
-        Eqs. 5-9 rearranged so that unmoved objects give back I exactly.
+        Eqs. 5-9 rearranged so that unmoved objects give back I exactly. ``held`` (B, N) bool
+        (model.hold_below; warp only): entities whose boxes stay, drawn without F's correction and, where the
+        refiner leaves the background alone (refine_background false), left alone by it too, so their pixels
+        are the frame's own bit for bit.
         """
         b, n = dyn_boxes.shape[:2]
         h, w = image.shape[-2:]
@@ -244,7 +247,10 @@ class Generator(nn.Module):
             obj = moved[:, :, :3]
             if self.cfg.correct:
                 correction = self.to_pixels.correction(dyn_feats.flatten(0, 1), crop(image, seg_boxes, p).float())
-                obj = obj + paste(correction, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
+                correction = paste(correction, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
+                if held is not None:
+                    correction = correction * (~held).float()[:, :, None, None, None]
+                obj = obj + correction
             m_dyn = moved[:, :, 3:] * v
         else:
             m_dyn = paste(dyn_masks.flatten(0, 1)[:, None], dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
@@ -273,6 +279,9 @@ class Generator(nn.Module):
         elif self.cfg.refine_background:
             i_hat = (i_un + self.refiner(i_un)).clamp(0, 1)
         else:
-            i_hat = (i_un + (1 - m_back) * self.refiner(i_un)).clamp(0, 1)
+            region = 1 - m_back
+            if held is not None and self.warps:  # a held object is copied, as the background is
+                region = (weight * (~held).float()[:, :, None, None, None]).sum(1) + m_synth
+            i_hat = (i_un + region * self.refiner(i_un)).clamp(0, 1)
         return {"I_hat": i_hat, "I_un": i_un, "I_obj": i_obj, "I_back": i_back, "I_synth": i_synth,
                 "M_back": m_back, "M_synth": m_synth, "M_dyn": m_dyn, "M_dyn_weighted": weight, "M_seg": m_seg}

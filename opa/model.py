@@ -107,6 +107,14 @@ class ModelConfig:
         "the pseudo labels' flow rule (opa.movers), join the segmenter's detections where they overlap none of its "
         "entities, with the motion the flow measured; the future frames' L_con targets include those moving since "
         "the frame before. What the segmenter misses of what already moves is then still predicted")
+    hold_below: float = option(
+        0.0, "pixels per step: an entity whose predicted centre at step k lies less than k x this (at the model's "
+        "resolution) from its box in the input frame is drawn exactly there; with generator.appearance warp and "
+        "refine_background false its pixels are that frame's own (no resampling, correction or refinement): a "
+        "motion that small is more often D's noise on a block at rest than a block's fall, and a sub-pixel shift "
+        "blurs the block in both cases. Only where the model predicts "
+        "(validation, evaluation, opa predict): training's steps draw D's own boxes, so L_pred's gradient reaches "
+        "every box D moves, however little. D's own state is unchanged. 0: off. Needs copy_from: input")
     copy_from: Literal["previous", "input"] = option(
         "previous", "the frame G copies background and object pixels from at each step: previous = the previous "
         "predicted frame (Eq. 7 read literally, the paper); input = the last real frame, with the objects' boxes "
@@ -116,6 +124,11 @@ class ModelConfig:
         if self.fit_motion and self.copy_from != "input":
             raise ValueError("fit_motion scales each step's motion from the input frame's boxes, so it needs "
                              "copy_from: input (set model.copy_from=input or model.fit_motion=false)")
+        if self.hold_below < 0:
+            raise ValueError(f"hold_below is a distance in pixels, at least 0; got {self.hold_below}")
+        if self.hold_below > 0 and self.copy_from != "input":
+            raise ValueError("hold_below measures each entity's motion from its box in the input frame, so it needs "
+                             "copy_from: input (set model.copy_from=input or model.hold_below=0)")
         if self.camera not in ("still", "affine", "homography"):
             raise ValueError(f"camera must be still, affine or homography, got {self.camera!r}")
         if self.camera != "still" and self.copy_from != "input":
@@ -420,7 +433,7 @@ class OPA(nn.Module):
         return ent, order
 
     def step(self, image: torch.Tensor, state: Entities, source: Entities | None = None, scale: float = 1.0,
-             cam: torch.Tensor | None = None) -> tuple[Entities, dict[str, Any]]:
+             cam: torch.Tensor | None = None, hold: float = 0.0) -> tuple[Entities, dict[str, Any]]:
         """One predicted step: D on the entities (Eq. 1), then G (Eq. 3) from the image I^t.
 
         ``source`` are the entities as they lie in ``image`` (where G takes background and
@@ -428,7 +441,8 @@ class OPA(nn.Module):
         ``scale`` (model.fit_motion) scales the boxes' change from ``source``'s for what G draws
         and the step reports; the returned state is D's own. ``cam`` (B, 3, 3; model.camera): the
         camera's motion since ``image``, which moves the image, the source boxes and D's boxes
-        (D's own state stays in ``image``'s coordinates).
+        (D's own state stays in ``image``'s coordinates). ``hold`` (pixels; model.hold_below): an entity whose
+        drawn box moved less than that from ``source``'s is drawn exactly at it, its pixels ``image``'s own.
         """
         source = state if source is None else source
         nxt = self.advance(state)
@@ -436,14 +450,19 @@ class OPA(nn.Module):
         src_boxes = source.boxes
         if scale != 1.0:
             boxes = source.boxes + scale * (boxes - source.boxes)
+        held = None
+        if hold > 0:
+            shift = torch.linalg.vector_norm(boxes[..., :2] - source.boxes[..., :2], dim=-1) * self.image_size
+            held = state.valid & (shift < hold)
+            boxes = torch.where(held[..., None], source.boxes, boxes)
         if cam is not None:
             image = camera.warp_image(image, cam)
             src_boxes = camera.warp_boxes(src_boxes, cam, self.image_size)
             boxes = camera.warp_boxes(boxes, cam, self.image_size)
         if not self.cfg.loss.pred_trains_dynamics:
             boxes, feats, masks = boxes.detach(), feats.detach(), masks.detach()
-        out = self.generator(image, src_boxes, source.drawn, boxes, feats, masks, state.valid)
-        out.update({"boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
+        out = self.generator(image, src_boxes, source.drawn, boxes, feats, masks, state.valid, held=held)
+        out.update({"held": held, "boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
                     "feats": feats, "valid": state.valid, "scores": state.scores})
         return nxt, out
 
@@ -486,7 +505,8 @@ class OPA(nn.Module):
         hom = None
         if earlier is not None:
             state, hom = self._start(state, earlier, history[:, -1], image, order)
-        outs = self._roll(image, state, steps, scales=self._scales(steps, motion_scale), cams=self._cams(hom, steps))
+        outs = self._roll(image, state, steps, scales=self._scales(steps, motion_scale), cams=self._cams(hom, steps),
+                          hold=self.cfg.hold_below)
         copied = set(self.fallback_steps()) if fallback else set()
         for k, out in enumerate(outs, 1):
             if k in copied:
@@ -556,22 +576,23 @@ class OPA(nn.Module):
 
     def _roll(self, image: torch.Tensor, state: Entities, steps: int,
               on_step: Callable[[int, Entities, dict[str, Any]], None] | None = None,
-              scales: Sequence[float] | None = None, cams: Sequence[torch.Tensor] | None = None
-              ) -> list[dict[str, Any]]:
+              scales: Sequence[float] | None = None, cams: Sequence[torch.Tensor] | None = None,
+              hold: float = 0.0) -> list[dict[str, Any]]:
         """``steps`` predicted frames from the entities ``state`` of the real frame ``image``.
 
         ``copy_from`` says what G copies from at each step: the previous prediction and the
         entities there (the paper), or the real frame and the entities as found in it.
         ``on_step(k, state, out)`` sees every step (the losses use it). ``scales[k-1]`` scales
         step k's motion from the input frame's boxes (model.fit_motion; copy_from input only);
-        ``cams[k-1]`` is the camera's motion H^k from ``image`` to step k (model.camera).
+        ``cams[k-1]`` is the camera's motion H^k from ``image`` to step k (model.camera); at step k an entity
+        whose drawn box moved less than k x ``hold`` px is drawn where it was (model.hold_below).
         """
         real, first = image, state
         outs = []
         for k in range(1, steps + 1):
             if self.cfg.copy_from == "input":
                 state, out = self.step(real, state, source=first, scale=1.0 if scales is None else scales[k - 1],
-                                       cam=None if cams is None else cams[k - 1])
+                                       cam=None if cams is None else cams[k - 1], hold=hold * k)
             else:
                 state, out = self.step(image, state)
             if on_step is not None:
@@ -764,7 +785,8 @@ class OPA(nn.Module):
         ``history`` (the context frames before it) only for model.camera."""
         frames = None if history is None else torch.cat([history, image[:, None]], 1)
         state, _, hom = self._cached_entities(objects, context, frames)
-        return self._roll(image, state, steps, scales=self._scales(steps, motion_scale), cams=self._cams(hom, steps))
+        return self._roll(image, state, steps, scales=self._scales(steps, motion_scale), cams=self._cams(hom, steps),
+                          hold=self.cfg.hold_below)
 
     def _cached_entities(self, objects: FrameObjects, context: int = 1, frames: torch.Tensor | None = None
                          ) -> tuple[Entities, torch.Tensor | None, torch.Tensor | None]:

@@ -110,3 +110,47 @@ def test_fit_motion_needs_the_input_frame_as_the_source():
 
     with pytest.raises(config_lib.ConfigError, match="copy_from: input"):
         config_lib.load(TrainConfig, None, ["model.fit_motion=true", "model.copy_from=previous"])
+
+
+def test_hold_below_draws_what_barely_moves_exactly_where_it_was_and_the_rest_where_d_says():
+    # A trained G (any weights: F's correction and the refiner change what they touch) and a D that moves boxes.
+    gen = GeneratorConfig(appearance="warp", mask_edges="guided", fill="inpaint", refine_background=False)
+    free = _model(generator=gen)
+    for p in list(free.dynamics.parameters()) + list(free.generator.parameters()):
+        torch.nn.init.normal_(p, std=0.2)
+    image = _image()
+    with torch.no_grad():
+        own = free.rollout(image, 2)
+    start, valid = own[0]["boxes_in"], own[0]["valid"]
+    assert valid.sum() >= 2 and not torch.equal(own[0]["I_hat"], image)
+    shift = torch.linalg.vector_norm(own[0]["boxes"][..., :2] - start[..., :2], dim=-1) * 32
+    moves = shift[valid].sort().values
+    assert moves[0] < moves[-1]
+
+    everything = _model(generator=gen, hold_below=float(moves[-1]) + 1.0)
+    everything.load_state_dict(free.state_dict())
+    with torch.no_grad():
+        held = everything.rollout(image, 2)
+    assert torch.equal(held[0]["I_hat"], image) and torch.equal(held[0]["boxes"], start)
+
+    # Between the smallest and the largest move: the small movers stay put, the others go where D says.
+    cut = float(moves[0] + moves[-1]) / 2
+    some = _model(generator=gen, hold_below=cut)
+    some.load_state_dict(free.state_dict())
+    with torch.no_grad():
+        part = some.rollout(image, 2)
+    stay = valid & (shift < cut)
+    assert stay.any() and (valid & ~stay).any()
+    assert torch.equal(part[0]["held"], stay)
+    assert torch.equal(part[0]["boxes"][stay], start[stay])
+    assert torch.equal(part[0]["boxes"][valid & ~stay], own[0]["boxes"][valid & ~stay])
+    assert torch.equal(part[1]["boxes_in"], own[1]["boxes_in"])  # D's own state is unchanged
+
+
+def test_hold_below_needs_the_input_frame_to_measure_motion_from():
+    import pytest
+
+    with pytest.raises(ValueError, match="copy_from"):
+        ModelConfig(hold_below=1.0, copy_from="previous")
+    with pytest.raises(ValueError, match="at least 0"):
+        ModelConfig(hold_below=-1.0, copy_from="input")

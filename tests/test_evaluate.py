@@ -276,7 +276,22 @@ def test_motion_is_scored_against_holding_every_box_still(runs, tiny_labels, tmp
         if b["static_ms"]:
             assert b["ms_ratio"] == pytest.approx(1.0)
             assert a["ms_ratio"] == pytest.approx(a["ms"] / a["static_ms"])
-    assert "against static (every box held)" in (tmp_path / "metrics.md").read_text()
+    # Split by whether each object has moved by that step: the two groups are all of them, and on the oracle
+    # (its entities the true boxes) holding an object at rest is exactly right.
+    objects = rep["models"]["opa-oracle"]["objects"]
+    for k, step in enumerate(moving["per_step"]):
+        falling, resting = objects["motion_moving"]["per_step"][k], objects["motion_resting"]["per_step"][k]
+        assert falling["n"] + resting["n"] == step["n"]
+        parts = [(g["n"], g["ms"], g["static_ms"]) for g in (falling, resting) if g["n"]]
+        assert sum(n * ms for n, ms, _ in parts) / step["n"] == pytest.approx(step["ms"])
+        assert sum(n * s for n, _, s in parts) / step["n"] == pytest.approx(step["static_ms"])
+        if resting["n"]:
+            assert resting["static_ms"] <= 0.5 ** 2 + 1e-6
+        if falling["n"]:
+            assert falling["static_ms"] > 0.5 ** 2
+    assert objects["motion_moving"]["all"]["n"] > 0
+    text = (tmp_path / "metrics.md").read_text()
+    assert "against static (every box held)" in text and "of the objects at rest:" in text
 
 
 def test_cli_evaluate_horizon_flag(runs, tiny_labels, tmp_path, capsys):

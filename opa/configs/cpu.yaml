@@ -43,6 +43,14 @@ model:
   generator: {hourglass_features: 32, hourglass_depth: 2, appearance: warp, mask_edges: guided, fill: inpaint,
               refine_background: false}
   copy_from: input
+  # Where the model predicts (not in training's steps), an entity D moves less than 1 px per step is drawn exactly
+  # where it was found: D's small moves are mostly noise on blocks at rest, and a sub-pixel shift blurs a block.
+  # Scored on two 7-minute OPAs of the quickstart's data and segmenter (2-core float32 host, docs/results.md,
+  # thirteenth session), 0 -> 1: MSE / copy-last 0.853 -> 0.860 and 0.866 -> 0.862 own test, 0.772 -> 0.767 and
+  # 0.760 -> 0.743 unseen look; SSIM 0.9157 -> 0.9197 and 0.9119 -> 0.9183 own (copy-last 0.9185), 0.9409 -> 0.9440
+  # and 0.9376 -> 0.9419 unseen (copy-last 0.9432). 0.5 gained less SSIM, 1.5 and 2 lost MSE on the own look.
+  # Held in training too, D learnt less (0.878 / 0.769 against 0.862 / 0.743 held only when predicting).
+  hold_below: 1.0
   # Detections under 0.9 are not entities: where the segmenter is unsure (a look it never saw) the frame
   # is copied instead of painted over. Chosen on the quickstart's test sets and checked on a fresh
   # unseen-look set (seed 2000): MSE / copy-last 0.977 -> 0.927 there (docs/results.md).

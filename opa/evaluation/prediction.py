@@ -179,6 +179,10 @@ def match_objects(entity_boxes: torch.Tensor, entity_valid: torch.Tensor, gt_box
     return [(int(ents[r]), int(objs[c])) for r, c in zip(rows, cols) if iou[r, c] >= min_iou]
 
 
+PER_STEP_OBJECT_KEYS = ("centre", "static", "iou", "false_moves", "centre_moving", "static_moving",
+                        "centre_resting", "static_resting")
+
+
 def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], context: int, size: int
                   ) -> dict[str, list[list[float]]]:
     """Per step, the centre errors (pixels) and mask IoUs of the matched objects of a batch.
@@ -187,6 +191,9 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     at the input frame: what D's motion has to beat. ``moving`` counts the objects whose centre
     has moved more than MIN_MOTION px by the last step, ``moving_matched`` those of them an
     entity matched: an object no entity found is copied, however well D moves the others.
+    ``centre_moving`` / ``static_moving`` and ``centre_resting`` / ``static_resting`` split ``centre`` and
+    ``static`` by whether the object's centre has moved more than MIN_MOTION px by that step: what D gains on
+    the objects that fall, and what it costs on those that stay.
     ``false_moves`` holds, per step, how far (pixels) each false entity's centre -- an entity that matched no
     object (background, a part, a shadow) -- moved from its input box: it is drawn where D puts it.
     """
@@ -197,6 +204,8 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     static: list[list[float]] = [[] for _ in range(steps)]
     iou: list[list[float]] = [[] for _ in range(steps)]
     false_moves: list[list[float]] = [[] for _ in range(steps)]
+    split: dict[str, list[list[float]]] = {f"{key}_{group}": [[] for _ in range(steps)]
+                                           for key in ("centre", "static") for group in ("moving", "resting")}
     matched, total, entities, moving, moving_matched = 0, 0, 0, 0, 0
     t0 = context - 1
     moved = moved_objects(gt, t0, t0 + steps)
@@ -213,6 +222,7 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
         false = [e for e in torch.nonzero(outs[0]["valid"][b]).flatten().tolist() if e not in paired]
         for k, out in enumerate(outs):
             t = t0 + 1 + k
+            moving_now = moved_objects(gt, t0, t)[b]
             for e in false:  # how far D moves what is not an object: every pixel of it is drawn where it goes
                 shift = (out["boxes"][b, e, :2].float() - outs[0]["boxes_in"][b, e, :2].float()) * size
                 false_moves[k].append(float(torch.linalg.vector_norm(shift)))
@@ -225,12 +235,15 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
                 centre[k].append(float(torch.linalg.vector_norm(box[:2] * size - tc)))
                 held = outs[0]["boxes_in"][b, e].float()
                 static[k].append(float(torch.linalg.vector_norm(held[:2] * size - tc)))
+                group = "moving" if bool(moving_now[o]) else "resting"
+                split[f"centre_{group}"][k].append(centre[k][-1])
+                split[f"static_{group}"][k].append(static[k][-1])
                 if "masks" in gt:
                     m = out["M_dyn"][b, e, 0] > 0.5  # G's paste of the entity's mask at its predicted box
                     g = gt["masks"][b, t, o].bool()
                     union = (m | g).sum()
                     iou[k].append(float((m & g).sum() / union) if union > 0 else 0.0)
-    return {"centre": centre, "static": static, "iou": iou, "false_moves": false_moves, "matched": [matched],
+    return {"centre": centre, "static": static, "iou": iou, "false_moves": false_moves, **split, "matched": [matched],
             "objects": [total], "entities": [entities], "moving": [moving], "moving_matched": [moving_matched]}
 
 
@@ -389,12 +402,10 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 sharp[name].append(gradient_energy(pred, region))
             if gt is not None and "boxes_in" in outs[0]:
                 errs = object_errors(outs, gt, clips.context, frames.shape[-1])
-                acc = objects.setdefault(name, {"centre": [[] for _ in range(steps)],
-                                                "static": [[] for _ in range(steps)],
-                                                "iou": [[] for _ in range(steps)],
-                                                "false_moves": [[] for _ in range(steps)], "matched": [],
-                                                "objects": [], "entities": [], "moving": [], "moving_matched": []})
-                for key in ("centre", "static", "iou", "false_moves"):
+                acc = objects.setdefault(name, {
+                    **{key: [[] for _ in range(steps)] for key in PER_STEP_OBJECT_KEYS},
+                    "matched": [], "objects": [], "entities": [], "moving": [], "moving_matched": []})
+                for key in PER_STEP_OBJECT_KEYS:
                     for k in range(steps):
                         acc[key][k].extend(errs[key][k])
                 for key in ("matched", "objects", "entities", "moving", "moving_matched"):
@@ -438,6 +449,9 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 "moving": sum(o["moving"]), "moving_matched": sum(o["moving_matched"]),
                 "centre_error_px": [_list_summary(c) for c in o["centre"]],
                 "motion": motion_summary(o["centre"], o["static"]),
+                # The same of the objects moving by each step, and of those at rest there.
+                "motion_moving": motion_summary(o["centre_moving"], o["static_moving"]),
+                "motion_resting": motion_summary(o["centre_resting"], o["static_resting"]),
                 "mask_iou": [_list_summary(c) for c in o["iou"]],
                 # How far D moved the false entities' centres from their input boxes (pixels), per step.
                 "false_entity_move_px": [_list_summary(c) for c in o["false_moves"]],
@@ -550,6 +564,9 @@ def format_table(report: dict[str, Any], markdown: bool = True) -> str:
                          f"mask IoU {iou}")
             if "motion" in o:
                 lines.append("  " + motion_line(o["motion"]))
+            for group, what in (("moving", "moving by then"), ("resting", "at rest")):
+                if f"motion_{group}" in o:
+                    lines.append(f"  of the objects {what}: " + motion_line(o[f"motion_{group}"]))
             if o.get("false_entities") and "false_entity_move_px" in o:
                 moves = ", ".join(fmt(s["mean"], 2) for s in o["false_entity_move_px"])
                 lines.append(f"  the false entities' centres moved {moves} px from their input boxes (mean per step)")

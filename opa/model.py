@@ -462,8 +462,8 @@ class OPA(nn.Module):
         if not self.cfg.loss.pred_trains_dynamics:
             boxes, feats, masks = boxes.detach(), feats.detach(), masks.detach()
         out = self.generator(image, src_boxes, source.drawn, boxes, feats, masks, state.valid, held=held)
-        out.update({"held": held, "boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size), "masks": masks,
-                    "feats": feats, "valid": state.valid, "scores": state.scores})
+        out.update({"boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size),
+                    "masks": masks, "feats": feats, "valid": state.valid, "scores": state.scores, "held": held})
         return nxt, out
 
     def advance(self, state: Entities) -> Entities:

@@ -118,9 +118,11 @@ class Predictor:
                 for e in range(xyxy.shape[0]):
                     if not bool(o["valid"][0, e]):
                         continue
-                    step.append({"entity": e, "box": [round(float(v), 2) for v in xyxy[e]],
-                                 "score": round(float(o["scores"][0, e]), 4),
-                                 "mask": encode_mask(masks[e].cpu().numpy())})
+                    item = {"entity": e, "box": [round(float(v), 2) for v in xyxy[e]],
+                            "score": round(float(o["scores"][0, e]), 4), "mask": encode_mask(masks[e].cpu().numpy())}
+                    if o.get("held") is not None:  # model.hold_below: drawn where it was found
+                        item["held"] = bool(o["held"][0, e])
+                    step.append(item)
             objects.append(step)
         return Prediction(rgb, frames, objects, self.fit)
 

@@ -146,6 +146,14 @@ def test_hold_below_draws_what_barely_moves_exactly_where_it_was_and_the_rest_wh
     assert torch.equal(part[0]["boxes"][valid & ~stay], own[0]["boxes"][valid & ~stay])
     assert torch.equal(part[1]["boxes_in"], own[1]["boxes_in"])  # D's own state is unchanged
 
+    # What a planner reads (opa predict's objects): which objects were held, beside their boxes.
+    from opa.predict import Predictor
+
+    frame = (image[0].permute(1, 2, 0) * 255).round().byte().numpy()
+    objects = Predictor(everything, 32).predict(frame, steps=1).objects[0]
+    assert objects and all(o["held"] for o in objects)
+    assert all("held" not in o for o in Predictor(free, 32).predict(frame, steps=1).objects[0])
+
 
 def test_hold_below_needs_the_input_frame_to_measure_motion_from():
     import pytest

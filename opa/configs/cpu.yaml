@@ -45,10 +45,12 @@ model:
   copy_from: input
   # Where the model predicts (not in training's steps), an entity D moves less than 1 px per step is drawn exactly
   # where it was found: D's small moves are mostly noise on blocks at rest, and a sub-pixel shift blurs a block.
-  # Scored on two 7-minute OPAs of the quickstart's data and segmenter (2-core float32 host, docs/results.md,
-  # thirteenth session), 0 -> 1: MSE / copy-last 0.853 -> 0.860 and 0.866 -> 0.862 own test, 0.772 -> 0.767 and
-  # 0.760 -> 0.743 unseen look; SSIM 0.9157 -> 0.9197 and 0.9119 -> 0.9183 own (copy-last 0.9185), 0.9409 -> 0.9440
-  # and 0.9376 -> 0.9419 unseen (copy-last 0.9432). 0.5 gained less SSIM, 1.5 and 2 lost MSE on the own look.
+  # Scored on three 7-minute OPAs of the quickstart's data and segmenter (2-core float32 host, docs/results.md,
+  # thirteenth session), 0 -> 1: MSE / copy-last 0.853 -> 0.860, 0.866 -> 0.862 and 0.879 -> 0.867 own test,
+  # 0.772 -> 0.767, 0.760 -> 0.743 and 0.789 -> 0.776 unseen look; SSIM 0.9157 -> 0.9197, 0.9119 -> 0.9183 and
+  # 0.9122 -> 0.9188 own (copy-last 0.9185), 0.9409 -> 0.9440, 0.9376 -> 0.9419 and 0.9376 -> 0.9413 unseen
+  # (copy-last 0.9432); the two-frame preset likewise (two seeds 0.798 / 0.785 -> 0.781 / 0.767). 0.5 gained
+  # less SSIM, 1.5 and 2 lost MSE on the own look.
   # Held in training too, D learnt less (0.878 / 0.769 against 0.862 / 0.743 held only when predicting).
   hold_below: 1.0
   # Detections under 0.9 are not entities: where the segmenter is unsure (a look it never saw) the frame

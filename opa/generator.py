@@ -228,7 +228,7 @@ class Generator(nn.Module):
         Eqs. 5-9 rearranged so that unmoved objects give back I exactly. ``held`` (B, N) bool
         (model.hold_below; warp only): entities whose boxes stay, drawn without F's correction and, where the
         refiner leaves the background alone (refine_background false), left alone by it too, so their pixels
-        are the frame's own bit for bit.
+        are the frame's own bit for bit, but where an object that moves uncovers them (M_synth, filled).
         """
         b, n = dyn_boxes.shape[:2]
         h, w = image.shape[-2:]
@@ -249,7 +249,7 @@ class Generator(nn.Module):
                 correction = self.to_pixels.correction(dyn_feats.flatten(0, 1), crop(image, seg_boxes, p).float())
                 correction = paste(correction, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
                 if held is not None:
-                    correction = correction * (~held).float()[:, :, None, None, None]
+                    correction = torch.where(held[:, :, None, None, None], torch.zeros_like(correction), correction)
                 obj = obj + correction
             m_dyn = moved[:, :, 3:] * v
         else:

@@ -110,11 +110,13 @@ class ModelConfig:
     hold_below: float = option(
         0.0, "pixels per step: an entity whose predicted centre at step k lies less than k x this (at the model's "
         "resolution) from its box in the input frame is drawn exactly there; with generator.appearance warp and "
-        "refine_background false its pixels are that frame's own (no resampling, correction or refinement): a "
+        "refine_background false its pixels are that frame's own (no resampling, correction or refinement; with "
+        "model.camera, the camera-moved frame's), but where an object that moves uncovers it: a "
         "motion that small is more often D's noise on a block at rest than a block's fall, and a sub-pixel shift "
         "blurs the block in both cases. Only where the model predicts "
-        "(validation, evaluation, opa predict): training's steps draw D's own boxes, so L_pred's gradient reaches "
-        "every box D moves, however little. D's own state is unchanged. 0: off. Needs copy_from: input")
+        "(validation, so best.ckpt and model.fallback / fit_motion judge the held drawing; evaluation; opa predict): "
+        "training's steps draw D's own boxes, so L_pred's gradient reaches every box D moves, however little. "
+        "D's own state is unchanged. 0: off. Needs copy_from: input")
     copy_from: Literal["previous", "input"] = option(
         "previous", "the frame G copies background and object pixels from at each step: previous = the previous "
         "predicted frame (Eq. 7 read literally, the paper); input = the last real frame, with the objects' boxes "

@@ -145,6 +145,16 @@ def test_hold_below_draws_what_barely_moves_exactly_where_it_was_and_the_rest_wh
     assert torch.equal(part[0]["boxes"][stay], start[stay])
     assert torch.equal(part[0]["boxes"][valid & ~stay], own[0]["boxes"][valid & ~stay])
     assert torch.equal(part[1]["boxes_in"], own[1]["boxes_in"])  # D's own state is unchanged
+    # At step k the threshold is k x hold_below (D's noise grows with the steps, a fall faster): a threshold
+    # under the least step-2 move, doubled, holds that entity there.
+    shift2 = torch.linalg.vector_norm(own[1]["boxes"][..., :2] - start[..., :2], dim=-1) * 32
+    per_step = 0.75 * float(shift2[valid].min())
+    stepwise = _model(generator=gen, hold_below=per_step)
+    stepwise.load_state_dict(free.state_dict())
+    with torch.no_grad():
+        second = stepwise.rollout(image, 2)[1]
+    assert (valid & (shift2 >= per_step) & second["held"]).any()
+    assert torch.equal(second["held"], valid & (shift2 < 2 * per_step))
 
     # What a planner reads (opa predict's objects): which objects were held, beside their boxes.
     from opa.predict import Predictor

@@ -179,8 +179,7 @@ def match_objects(entity_boxes: torch.Tensor, entity_valid: torch.Tensor, gt_box
     return [(int(ents[r]), int(objs[c])) for r, c in zip(rows, cols) if iou[r, c] >= min_iou]
 
 
-PER_STEP_OBJECT_KEYS = ("centre", "static", "iou", "false_moves", "centre_moving", "static_moving",
-                        "centre_resting", "static_resting")
+PER_STEP_OBJECT_KEYS = ("centre", "static", "iou", "false_moves", "moving_now")
 
 
 def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], context: int, size: int
@@ -191,9 +190,8 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     at the input frame: what D's motion has to beat. ``moving`` counts the objects whose centre
     has moved more than MIN_MOTION px by the last step, ``moving_matched`` those of them an
     entity matched: an object no entity found is copied, however well D moves the others.
-    ``centre_moving`` / ``static_moving`` and ``centre_resting`` / ``static_resting`` split ``centre`` and
-    ``static`` by whether the object's centre has moved more than MIN_MOTION px by that step: what D gains on
-    the objects that fall, and what it costs on those that stay.
+    ``moving_now``, beside ``centre`` and ``static``, says whether each of those objects' centre has moved more
+    than MIN_MOTION px by that step: what D gains on the objects that fall, and what it costs on those that stay.
     ``false_moves`` holds, per step, how far (pixels) each false entity's centre -- an entity that matched no
     object (background, a part, a shadow) -- moved from its input box: it is drawn where D puts it.
     """
@@ -204,11 +202,11 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     static: list[list[float]] = [[] for _ in range(steps)]
     iou: list[list[float]] = [[] for _ in range(steps)]
     false_moves: list[list[float]] = [[] for _ in range(steps)]
-    split: dict[str, list[list[float]]] = {f"{key}_{group}": [[] for _ in range(steps)]
-                                           for key in ("centre", "static") for group in ("moving", "resting")}
+    moving_now: list[list[bool]] = [[] for _ in range(steps)]
     matched, total, entities, moving, moving_matched = 0, 0, 0, 0, 0
     t0 = context - 1
-    moved = moved_objects(gt, t0, t0 + steps)
+    moved_by = [moved_objects(gt, t0, t0 + 1 + k) for k in range(steps)]  # (B, O) per step
+    moved = moved_by[-1]
     for b in range(gt["boxes"].shape[0]):
         vis0 = gt["visible"][b, t0] & gt["valid"][b]
         inp = cxcywh_to_xyxy(outs[0]["boxes_in"][b].float(), size)
@@ -222,7 +220,6 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
         false = [e for e in torch.nonzero(outs[0]["valid"][b]).flatten().tolist() if e not in paired]
         for k, out in enumerate(outs):
             t = t0 + 1 + k
-            moving_now = moved_objects(gt, t0, t)[b]
             for e in false:  # how far D moves what is not an object: every pixel of it is drawn where it goes
                 shift = (out["boxes"][b, e, :2].float() - outs[0]["boxes_in"][b, e, :2].float()) * size
                 false_moves[k].append(float(torch.linalg.vector_norm(shift)))
@@ -235,15 +232,14 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
                 centre[k].append(float(torch.linalg.vector_norm(box[:2] * size - tc)))
                 held = outs[0]["boxes_in"][b, e].float()
                 static[k].append(float(torch.linalg.vector_norm(held[:2] * size - tc)))
-                group = "moving" if bool(moving_now[o]) else "resting"
-                split[f"centre_{group}"][k].append(centre[k][-1])
-                split[f"static_{group}"][k].append(static[k][-1])
+                moving_now[k].append(bool(moved_by[k][b, o]))
                 if "masks" in gt:
                     m = out["M_dyn"][b, e, 0] > 0.5  # G's paste of the entity's mask at its predicted box
                     g = gt["masks"][b, t, o].bool()
                     union = (m | g).sum()
                     iou[k].append(float((m & g).sum() / union) if union > 0 else 0.0)
-    return {"centre": centre, "static": static, "iou": iou, "false_moves": false_moves, **split, "matched": [matched],
+    return {"centre": centre, "static": static, "iou": iou, "false_moves": false_moves, "moving_now": moving_now,
+            "matched": [matched],
             "objects": [total], "entities": [entities], "moving": [moving], "moving_matched": [moving_matched]}
 
 
@@ -310,6 +306,11 @@ def ratio_summary(model: torch.Tensor, base: torch.Tensor) -> dict[str, Any]:
     model, base = model.double(), base.double()
     return {"per_step": [one(model[:, k], base[:, k]) for k in range(model.shape[1])],
             **one(model.mean(1), base.mean(1))}
+
+
+def _where(values: list[list[float]], flags: list[list[bool]], want: bool) -> list[list[float]]:
+    """Per step, the values whose flag is ``want``."""
+    return [[v for v, f in zip(vs, fs) if f == want] for vs, fs in zip(values, flags)]
 
 
 def _list_summary(values: list[float]) -> dict[str, Any]:
@@ -450,8 +451,9 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 "centre_error_px": [_list_summary(c) for c in o["centre"]],
                 "motion": motion_summary(o["centre"], o["static"]),
                 # The same of the objects moving by each step, and of those at rest there.
-                "motion_moving": motion_summary(o["centre_moving"], o["static_moving"]),
-                "motion_resting": motion_summary(o["centre_resting"], o["static_resting"]),
+                **{f"motion_{group}": motion_summary(_where(o["centre"], o["moving_now"], want),
+                                                     _where(o["static"], o["moving_now"], want))
+                   for group, want in (("moving", True), ("resting", False))},
                 "mask_iou": [_list_summary(c) for c in o["iou"]],
                 # How far D moved the false entities' centres from their input boxes (pixels), per step.
                 "false_entity_move_px": [_list_summary(c) for c in o["false_moves"]],

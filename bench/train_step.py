@@ -1,7 +1,7 @@
 """Steps per second of the dynamics stage (D alone) and stage 1 (D and G) on cached segmenter outputs beside
 the joint step, one run; or of a pixel baseline's step (method=nofactor, nofactor-gt or simvp).
 
-    python bench/train_step.py [--config configs/cpu.yaml] [--steps 3] [--stage1-steps 20] [--batch 4] [precision=32-true]
+    python bench/train_step.py [--config configs/cpu.yaml] [--steps 3] [--stage1-steps 20] [--batch 4] [--valid 3] [precision=32-true]
     python bench/train_step.py --config configs/cpu.yaml --steps 20 method=simvp
 
 Random clips at the config's resolution, random-init weights. The joint step is the
@@ -44,6 +44,9 @@ def main() -> None:
     ap.add_argument("--stage1-steps", type=int, default=20, help="stage-1 steps timed")
     ap.add_argument("--dynamics-steps", type=int, default=20, help="dynamics-stage steps timed")
     ap.add_argument("--batch", type=int, default=None, help="clips per step (default: the config's, for both)")
+    ap.add_argument("--valid", type=int, default=None,
+                    help="objects per clip frame in the stage-1 and dynamics-stage batches (default: what the "
+                         "random-init segmenter finds on noise, usually every slot); D and G work on those only")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     cfg = with_machine_precision(config_lib.load(TrainConfig, args.config, args.overrides))
@@ -64,7 +67,7 @@ def main() -> None:
 
     # Stage 1: the objects of every clip frame computed once, as the cache does.
     frames1 = torch.rand(batch1, t_len, 3, size, size)
-    objects = find_objects(model, frames1)
+    objects = _with_objects(find_objects(model, frames1), args.valid, size)
 
     # As Lightning runs them: a bf16 precision puts the forward passes under bfloat16 autocast.
     def autocast():
@@ -91,7 +94,8 @@ def main() -> None:
                               [*model.dynamics.parameters(), *model.generator.parameters()], args.stage1_steps)
     # The dynamics stage: D alone on the objects of longer clips, more of them a step.
     batch0 = cfg.staged.dynamics_batch_size
-    objects0 = find_objects(model, torch.rand(batch0, cfg.staged.dynamics_horizon + 1, 3, size, size))
+    objects0 = _with_objects(find_objects(model, torch.rand(batch0, cfg.staged.dynamics_horizon + 1, 3, size, size)),
+                             args.valid, size)
     dynamics = seconds_per_step(lambda: model.dynamics_losses(objects0)["L"], list(model.dynamics.parameters()),
                                 args.dynamics_steps)
 
@@ -123,6 +127,10 @@ def main() -> None:
           f"stage), {cfg.model.segmenter.backbone} segmenter, D interaction {cfg.model.dynamics.interaction}, "
           f"width {cfg.model.dynamics.width}, reduce {cfg.model.dynamics.reduce}, precision {cfg.precision}, "
           f"{torch.get_num_threads()} threads")
+    # An entity is one of the top N detections scoring at least model.min_score (opa.model.select_entities).
+    found = (objects.scores[:, 0] >= cfg.model.min_score).sum(-1).clamp(max=cfg.model.entities).float().mean()
+    print(f"stage 1 and dynamics stage: {found:.1f} of the {cfg.model.entities} entity slots of a clip hold an "
+          f"object (--valid)")
     print(f"{'':<14}{'batch':>6}{'s/step':>9}{'steps/s':>9}{'clips/s':>9}")
     print(f"{'dynamics':<14}{batch0:>6}{dynamics:>9.3f}{1 / dynamics:>9.2f}{batch0 / dynamics:>9.1f}")
     print(f"{'stage 1':<14}{batch1:>6}{stage1:>9.3f}{1 / stage1:>9.2f}{batch1 / stage1:>9.1f}")
@@ -133,6 +141,24 @@ def main() -> None:
         print(f"  {name:<38} {t / args.steps:6.2f} s  {100 * t / total:5.1f}%")
     other = total - sum(times.values())
     print(f"  {'rest (association, losses, entities)':<38} {other / args.steps:6.2f} s  {100 * other / total:5.1f}%")
+
+
+def _with_objects(objects, valid: int | None, size: int):
+    """``objects`` with every clip frame holding ``valid`` confident, non-overlapping objects (None: as found)."""
+    if valid is None:
+        return objects
+    b, t, d = objects.boxes.shape[:3]
+    if valid > d:
+        raise SystemExit(f"--valid {valid}: the cache keeps {d} objects a frame")
+    g = torch.Generator().manual_seed(0)
+    side = size / (valid + 1)
+    x0 = torch.arange(d, dtype=torch.float32) * side + side / 4  # a row of boxes, side / 2 apart
+    boxes = torch.stack([x0, torch.full_like(x0, size * 0.4), x0 + side * 0.5, torch.full_like(x0, size * 0.6)], -1)
+    objects.boxes = boxes.expand(b, t, d, 4).clone()
+    objects.scores = (torch.arange(d) < valid).float().expand(b, t, d).clone()
+    objects.masks = torch.rand(objects.masks.shape, generator=g)
+    objects.count = torch.full((b, t), valid)
+    return objects
 
 
 def _pixel_baseline(cfg: TrainConfig, batch: int, steps: int) -> None:

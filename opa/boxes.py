@@ -12,6 +12,8 @@ so one model serves any resolution); the segmenter and the data speak pixel
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 import torch.nn.functional as F
 from torchvision.ops import roi_align
@@ -27,6 +29,19 @@ def cxcywh_to_xyxy(boxes: torch.Tensor, size: int | float) -> torch.Tensor:
     """Normalised ``(cx, cy, w, h)`` to pixel ``(x0, y0, x1, y1)``."""
     cx, cy, w, h = boxes.unbind(-1)
     return torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], -1) * size
+
+
+def on_rows(fn: Callable[..., torch.Tensor], rows: torch.Tensor, *xs: torch.Tensor) -> torch.Tensor:
+    """``fn`` (a per-row map, such as a convolution over a batch of patches) applied to the rows ``rows`` (1-D
+    indices) of its inputs ``xs`` only; the other rows of the result are zeros. Those rows are what ``fn(*xs)``
+    gives (up to the summation order a batch size can change), at the cost of the rows asked for."""
+    if rows.numel() == xs[0].shape[0]:
+        return fn(*xs)
+    if rows.numel() == 0:  # one row for the shape (not every op takes an empty batch), none of it kept
+        y = fn(*(x[:1] for x in xs)).detach()
+        return y.new_zeros(xs[0].shape[0], *y.shape[1:])
+    y = fn(*(x[rows] for x in xs))
+    return y.new_zeros(xs[0].shape[0], *y.shape[1:]).index_copy(0, rows, y)
 
 
 def box_cover(boxes: torch.Tensor, valid: torch.Tensor, size: int, margin: float = 0.0) -> torch.Tensor:

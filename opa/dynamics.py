@@ -30,7 +30,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from opa.boxes import crop, paste
+from opa.boxes import crop, on_rows, paste
 from opa.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh  # noqa: F401  (re-exported: D's callers convert with them)
 from opa.config import option
 
@@ -258,9 +258,13 @@ class Dynamics(nn.Module):
         p = self.cfg.patch_size
         seen = [feats, masks[:, :, None]] if self.cfg.inputs == "features+mask" else [masks[:, :, None]]
         patch = torch.cat(seen, 2).flatten(0, 1)  # (B*N, C+1 or 1, P, P)
-        z = self.encoder(patch).view(b, n, -1)
+        alive = valid if valid is not None else torch.ones(b, n, dtype=torch.bool, device=boxes.device)
+        # The patch convolutions (most of D's time) see the valid slots only: an empty slot's output is
+        # its input (below) and no valid entity reads its latent, and 30-50% of the slots of a block-stack
+        # clip are empty (bench/train_step.py).
+        rows = alive.flatten().nonzero().flatten()
+        z = on_rows(self.encoder, rows, patch).view(b, n, -1)
         inputs = [z, boxes]
-        alive = valid if valid is not None else torch.ones(b, n, dtype=torch.bool, device=z.device)
         v = None
         if self.cfg.velocity:
             v = boxes.new_zeros(b, n, 2) if velocity is None else velocity.to(boxes.dtype)
@@ -290,7 +294,7 @@ class Dynamics(nn.Module):
         else:
             wh = boxes[..., 2:]
         next_boxes = torch.cat([boxes[..., :2] + dbox[..., :2], wh], -1)
-        dpatch = self.decoder(self.to_latent(h).flatten(0, 1)).view(b, n, -1, p, p)
+        dpatch = on_rows(self.decoder, rows, self.to_latent(h).flatten(0, 1)).view(b, n, -1, p, p)
         next_feats = feats + dpatch[:, :, :-1] if self.cfg.features == "predict" else feats
         # The mask is updated in logit space so it stays a probability.
         logit = torch.logit(masks.clamp(1e-4, 1 - 1e-4))

@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from opa.boxes import crop, paste, warp
+from opa.boxes import crop, on_rows, paste, warp
 from opa.config import option
 
 
@@ -199,23 +199,43 @@ class Generator(nn.Module):
             nn.init.zeros_(self.refiner.out.weight)
             nn.init.zeros_(self.refiner.out.bias)
 
-    def fill(self, image: torch.Tensor, i_obj: torch.Tensor, i_back: torch.Tensor, footprint: torch.Tensor
-             ) -> torch.Tensor:
+    def fill(self, image: torch.Tensor, i_obj: torch.Tensor, i_back: torch.Tensor, footprint: torch.Tensor,
+             base: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """What M_synth takes (Eq. 9): Psi(I_obj, I_back), the inpainting of ``image`` where the objects
-        were (``footprint`` (B, 1, H, W), their summed masks there), or Psi as a residual on it."""
+        were (``footprint`` (B, 1, H, W), their summed masks there), or Psi as a residual on it; and that
+        inpainting (None for psi), which ``base`` hands in when it is already known."""
         if self.cfg.fill == "psi":
-            return torch.sigmoid(self.psi(torch.cat([i_obj, i_back], 1)))
-        # The footprints of every entity, a pixel wider than their soft edges, so the inpainting reads only
-        # pixels no object covers: filling from the object that left would paint it back as a smear.
-        hole = F.max_pool2d((footprint > 0.05).float(), 3, stride=1, padding=1)[:, 0] > 0
-        base = inpaint(image, hole, self.cfg.inpaint_radius, self.cfg.inpaint_method)
+            return torch.sigmoid(self.psi(torch.cat([i_obj, i_back], 1))), None
+        if base is None:
+            # The footprints of every entity, a pixel wider than their soft edges, so the inpainting reads only
+            # pixels no object covers: filling from the object that left would paint it back as a smear.
+            hole = F.max_pool2d((footprint > 0.05).float(), 3, stride=1, padding=1)[:, 0] > 0
+            base = inpaint(image, hole, self.cfg.inpaint_radius, self.cfg.inpaint_method)
         if self.psi is None:
-            return base
-        return (base + self.psi(torch.cat([i_obj, i_back, base], 1))).clamp(0, 1)
+            return base, base
+        return (base + self.psi(torch.cat([i_obj, i_back, base], 1))).clamp(0, 1), base
+
+    def _input_masks(self, image: torch.Tensor, seg_boxes: torch.Tensor, seg_masks: torch.Tensor, v: torch.Tensor
+                     ) -> torch.Tensor:
+        """M_seg (B, N, 1, H, W): the input masks pasted at their boxes (and with the warp appearance, their
+        edges as mask_edges says); ``v`` (B, N, 1, 1, 1) 1 for a valid slot, else 0."""
+        b, n = seg_boxes.shape[:2]
+        h, w = image.shape[-2:]
+        m_seg = paste(seg_masks.flatten(0, 1)[:, None], seg_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
+        if not self.warps:
+            return m_seg
+        if self.cfg.mask_edges.startswith("guided"):
+            gray = image.float().mean(1, keepdim=True)
+            m_seg = guided_filter(gray, m_seg[:, :, 0], self.cfg.guided_radius, self.cfg.guided_eps)[:, :, None] * v
+        if self.cfg.mask_edges.endswith("footprint"):
+            k = 2 * self.cfg.footprint_grow + 1
+            m_seg = F.max_pool2d((m_seg[:, :, 0] > 0.5).float(), k, stride=1, padding=k // 2)[:, :, None] * v
+        return m_seg
 
     def forward(self, image: torch.Tensor, seg_boxes: torch.Tensor, seg_masks: torch.Tensor,
                 dyn_boxes: torch.Tensor, dyn_feats: torch.Tensor, dyn_masks: torch.Tensor,
-                valid: torch.Tensor, held: torch.Tensor | None = None) -> dict[str, Any]:
+                valid: torch.Tensor, held: torch.Tensor | None = None, source: dict[str, Any] | None = None
+                ) -> dict[str, Any]:
         """image I^t (B, 3, H, W); boxes (B, N, 4) normalised cxcywh; masks (B, N, P, P); feats (B, N, C, P, P);
         ``seg_masks`` at any resolution (generator.mask_size).
 
@@ -229,25 +249,33 @@ class Generator(nn.Module):
         (model.hold_below; warp only): entities whose boxes stay, drawn without F's correction and, where the
         refiner leaves the background alone (refine_background false), left alone by it too, so their pixels
         are the frame's own bit for bit, but where an object that moves uncovers them (M_synth, filled).
+        ``source``: the output of a call with the same ``image``, ``seg_boxes``, ``seg_masks`` and ``valid``
+        (a rollout that draws every step from the input frame), whose M_seg and inpainting (``I_inpaint``)
+        depend on nothing else and are taken as they are.
         """
         b, n = dyn_boxes.shape[:2]
         h, w = image.shape[-2:]
         p = dyn_feats.shape[-1]
         v = valid.float()[:, :, None, None, None]
-        m_seg = paste(seg_masks.flatten(0, 1)[:, None], seg_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
+        m_seg = source["M_seg"] if source is not None else self._input_masks(image, seg_boxes, seg_masks, v)
         if self.warps:
-            if self.cfg.mask_edges.startswith("guided"):
-                gray = image.float().mean(1, keepdim=True)
-                m_seg = guided_filter(gray, m_seg[:, :, 0], self.cfg.guided_radius, self.cfg.guided_eps)[:, :, None] * v
-            if self.cfg.mask_edges.endswith("footprint"):
-                k = 2 * self.cfg.footprint_grow + 1
-                m_seg = F.max_pool2d((m_seg[:, :, 0] > 0.5).float(), k, stride=1, padding=k // 2)[:, :, None] * v
+            # Warp, F and paste for the valid slots only (an empty one weighs nothing: v = 0), which are
+            # half to two thirds of them in a block-stack clip.
+            rows = valid.flatten().nonzero().flatten()
             frame = image.float()[:, None].expand(-1, n, -1, -1, -1)
-            moved = warp(torch.cat([frame, m_seg], 2), seg_boxes, dyn_boxes)  # one resampling of both
+            layers = torch.cat([frame, m_seg], 2).flatten(0, 1)  # (B*N, 4, H, W)
+
+            def move(x: torch.Tensor, fb: torch.Tensor, tb: torch.Tensor) -> torch.Tensor:
+                return warp(x[None], fb[None], tb[None])[0]  # one resampling of both
+
+            moved = on_rows(move, rows, layers, seg_boxes.flatten(0, 1), dyn_boxes.flatten(0, 1)).view(b, n, 4, h, w)
             obj = moved[:, :, :3]
             if self.cfg.correct:
-                correction = self.to_pixels.correction(dyn_feats.flatten(0, 1), crop(image, seg_boxes, p).float())
-                correction = paste(correction, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
+                def correct(f: torch.Tensor, pixels: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+                    return paste(self.to_pixels.correction(f, pixels), box, (h, w))
+
+                correction = on_rows(correct, rows, dyn_feats.flatten(0, 1), crop(image, seg_boxes, p).float(),
+                                     dyn_boxes.flatten(0, 1)).view(b, n, 3, h, w)
                 if held is not None:
                     correction = torch.where(held[:, :, None, None, None], torch.zeros_like(correction), correction)
                 obj = obj + correction
@@ -268,7 +296,8 @@ class Generator(nn.Module):
             m_back = (1 - m_seg_sum - m_dyn_sum).clamp(0, 1)  # Eq. 6
             m_synth = (1 - m_back - m_dyn_sum).clamp(0, 1)  # Eq. 8
         i_back = m_back * image  # Eq. 7
-        fill = self.fill(image, i_obj, i_back, m_seg_sum)
+        fill, inpainted = self.fill(image, i_obj, i_back, m_seg_sum,
+                                    None if source is None else source["I_inpaint"])
         i_synth = m_synth * fill  # Eq. 9
         if self.warps:
             i_un = image + (weight * (obj - image[:, None])).sum(1) + m_synth * (fill - image)
@@ -284,4 +313,5 @@ class Generator(nn.Module):
                 region = (weight * (~held).float()[:, :, None, None, None]).sum(1) + m_synth
             i_hat = (i_un + region * self.refiner(i_un)).clamp(0, 1)
         return {"I_hat": i_hat, "I_un": i_un, "I_obj": i_obj, "I_back": i_back, "I_synth": i_synth,
-                "M_back": m_back, "M_synth": m_synth, "M_dyn": m_dyn, "M_dyn_weighted": weight, "M_seg": m_seg}
+                "M_back": m_back, "M_synth": m_synth, "M_dyn": m_dyn, "M_dyn_weighted": weight, "M_seg": m_seg,
+                "I_inpaint": inpainted}

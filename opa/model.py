@@ -435,7 +435,8 @@ class OPA(nn.Module):
         return ent, order
 
     def step(self, image: torch.Tensor, state: Entities, source: Entities | None = None, scale: float = 1.0,
-             cam: torch.Tensor | None = None, hold: float = 0.0) -> tuple[Entities, dict[str, Any]]:
+             cam: torch.Tensor | None = None, hold: float = 0.0, drawn: dict[str, Any] | None = None
+             ) -> tuple[Entities, dict[str, Any]]:
         """One predicted step: D on the entities (Eq. 1), then G (Eq. 3) from the image I^t.
 
         ``source`` are the entities as they lie in ``image`` (where G takes background and
@@ -445,6 +446,8 @@ class OPA(nn.Module):
         camera's motion since ``image``, which moves the image, the source boxes and D's boxes
         (D's own state stays in ``image``'s coordinates). ``hold`` (pixels; model.hold_below): an entity whose
         drawn box moved less than that from ``source``'s is drawn exactly at it, its pixels ``image``'s own.
+        ``drawn``: the output of an earlier step from the same ``image`` and ``source`` with no ``cam``, whose
+        input masks and inpainting G takes rather than computes again.
         """
         source = state if source is None else source
         nxt = self.advance(state)
@@ -463,7 +466,8 @@ class OPA(nn.Module):
             boxes = camera.warp_boxes(boxes, cam, self.image_size)
         if not self.cfg.loss.pred_trains_dynamics:
             boxes, feats, masks = boxes.detach(), feats.detach(), masks.detach()
-        out = self.generator(image, src_boxes, source.drawn, boxes, feats, masks, state.valid, held=held)
+        out = self.generator(image, src_boxes, source.drawn, boxes, feats, masks, state.valid, held=held,
+                             source=drawn if cam is None else None)
         out.update({"boxes_in": state.boxes, "boxes": boxes, "boxes_xyxy": cxcywh_to_xyxy(boxes, self.image_size),
                     "masks": masks, "feats": feats, "valid": state.valid, "scores": state.scores, "held": held})
         return nxt, out
@@ -593,8 +597,11 @@ class OPA(nn.Module):
         outs = []
         for k in range(1, steps + 1):
             if self.cfg.copy_from == "input":
+                # Every step draws from the same frame and entities: G's input masks and inpainting are
+                # computed at the first.
                 state, out = self.step(real, state, source=first, scale=1.0 if scales is None else scales[k - 1],
-                                       cam=None if cams is None else cams[k - 1], hold=hold * k)
+                                       cam=None if cams is None else cams[k - 1], hold=hold * k,
+                                       drawn=outs[0] if outs and cams is None else None)
             else:
                 state, out = self.step(image, state)
             if on_step is not None:

@@ -142,6 +142,57 @@ def test_the_rollout_hands_d_each_step_s_motion():
     assert seen[1].abs().sum() > 0
 
 
+def _randomised(module):
+    torch.manual_seed(3)
+    for p in module.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    return module
+
+
+@pytest.mark.parametrize("interaction", ["none", "attention"])
+def test_an_empty_slot_changes_nothing_d_predicts_or_learns(interaction):
+    # D's convolutions see the valid slots only: whatever an empty slot holds (NaN features and mask here)
+    # the valid entities' next state and D's gradients are those of the same entities with no slot beside them.
+    dyn = _randomised(Dynamics(DynamicsConfig(feature_channels=8, interaction=interaction)))
+    boxes, feats, masks = _state(b=1)
+    junk_feats, junk_masks = feats.clone(), masks.clone()
+    junk_feats[0, 1], junk_masks[0, 1] = float("nan"), float("nan")
+    runs = []
+    for args in ((boxes, junk_feats, junk_masks, torch.tensor([[True, False, True]])),
+                 (boxes[:, [0, 2]], feats[:, [0, 2]], masks[:, [0, 2]], torch.ones(1, 2, dtype=torch.bool))):
+        dyn.zero_grad()
+        nb, nf, nm = dyn(*args)
+        keep = [0, 2] if nb.shape[1] == 3 else [0, 1]
+        (nb[:, keep].sum() + nf[:, keep].sum() + nm[:, keep].sum()).backward()
+        runs.append(((nb[:, keep], nf[:, keep], nm[:, keep]), [p.grad.clone() for p in dyn.parameters()]))
+    (with_empty, grads_empty), (alone, grads_alone) = runs
+    for a, b in zip(with_empty, alone):
+        assert torch.allclose(a, b, atol=1e-6)
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(grads_empty, grads_alone))
+    assert any(g.abs().sum() > 0 for g in grads_empty)
+
+
+def test_an_empty_slot_changes_nothing_a_warping_g_draws():
+    # G warps, corrects and pastes the valid slots only; an empty one, whatever it holds, draws nothing.
+    g = _randomised(Generator(GeneratorConfig(feature_channels=8, appearance="warp", fill="inpaint",
+                                              mask_edges="guided", refine_background=False)))
+    boxes, feats, masks = _state(b=1, c=8)
+    image = torch.rand(1, 3, 32, 32)
+    moved = boxes.clone()
+    moved[..., 0] += 0.07
+    junk = torch.rand(1, 3, 4) * 0.5 + 0.25
+    both = g(image, torch.cat([boxes[:, :1], junk[:, 1:2], boxes[:, 2:]], 1), masks,
+             torch.cat([moved[:, :1], junk[:, 1:2], moved[:, 2:]], 1), feats * 3, masks,
+             torch.tensor([[True, False, True]]))
+    alone = g(image, boxes[:, [0, 2]], masks[:, [0, 2]], moved[:, [0, 2]], feats[:, [0, 2]] * 3, masks[:, [0, 2]],
+              torch.ones(1, 2, dtype=torch.bool))
+    assert not torch.allclose(alone["I_hat"], image, atol=1e-3)
+    assert torch.allclose(both["I_hat"], alone["I_hat"], atol=1e-5)
+    assert both["M_dyn"][:, 1].abs().sum() == 0
+    none = g(image, boxes, masks, moved, feats * 3, masks, torch.zeros(1, 3, dtype=torch.bool))
+    assert torch.equal(none["I_hat"], image)
+
+
 def _generate(n_valid=2, refine=True):
     g = Generator(GeneratorConfig(feature_channels=8, refine=refine))
     boxes, feats, masks = _state(b=1, c=8)

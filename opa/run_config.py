@@ -145,6 +145,10 @@ class OptimConfig:
         0.0, "decay of an exponential moving average of the weights, updated after every optimiser step: validation, "
         "best.ckpt and last.ckpt hold the average (opa.training.ema), the optimiser goes on from the current "
         "weights; 0: off (the model is the last step's weights)")
+    anneal: float = option(
+        0.0, "the last fraction of the run's training time (max_minutes after caching; else of max_steps) over which "
+        "every learning rate falls linearly to zero, so the run ends on settled weights rather than wherever its "
+        "last steps left them (budgeted training: Li et al., ICLR 2020); 0: off")
     grad_clip: float = option(
         10.0, "gradient norm clip, applied to each parameter group (D, G, segmenter) on its own: one norm over "
         "all would let the segmenter's gradients, hundreds of times D's and G's, shrink theirs; 0 turns it off")
@@ -152,6 +156,8 @@ class OptimConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"optim.ema must be in [0, 1) (0: off), got {self.ema}")
+        if not 0.0 <= self.anneal <= 1.0:
+            raise ValueError(f"optim.anneal must be in [0, 1] (0: off), got {self.anneal}")
 
 
 @dataclass

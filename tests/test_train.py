@@ -83,6 +83,21 @@ def test_resume_continues_exactly_as_an_uninterrupted_run_and_hands_on_the_avera
     assert not torch.allclose(first, average)  # a second epoch did change the weights
 
 
+def test_annealed_learning_rates_fall_to_zero_at_the_end_of_the_budget(pretrained, tiny_labels, tmp_path):
+    seg = pretrained / "pretrain-seg" / "segmenter.pt"
+    lrs = {}
+    for anneal in (0.0, 0.5):
+        out = tmp_path / f"anneal{anneal}"
+        train(tiny_labels, out, _cfg("max_steps=6", "max_epochs=5", f"optim.anneal={anneal}", "optim.decay=1.0"),
+              segmenter=seg, log=lambda m: None)
+        blob = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+        assert blob["global_step"] == 6
+        lrs[anneal] = {g["name"]: g["lr"] for g in blob["optimizer_states"][0]["param_groups"]}
+    cfg = _cfg().optim
+    assert lrs[0.0]["dynamics"] == cfg.lr_dynamics and lrs[0.0]["generator"] == cfg.lr_generator
+    assert lrs[0.5]["dynamics"] == 0.0 and lrs[0.5]["generator"] == 0.0
+
+
 def test_nan_loss_stops_naming_the_term_and_keeps_the_checkpoint(pretrained, tiny_labels, tmp_path, monkeypatch):
     seg = pretrained / "pretrain-seg" / "segmenter.pt"
     train(tiny_labels, tmp_path, _cfg("max_epochs=1"), segmenter=seg, log=lambda m: None)

@@ -92,6 +92,8 @@ class OPAModule(L.LightningModule):
         self.loaders: dict[int, tuple[DataLoader, DataLoader | None]] = {}
         # Training seconds at which stages 0 and 1 end, when max_minutes is set.
         self.stage_ends: dict[int, float] = {}
+        # The training seconds of the run's budget (after caching), for optim.anneal; None: no time bound.
+        self.train_seconds: float | None = None
         self.log_fn: Any = print
         self._val: dict[str, list[torch.Tensor]] = {}
         self._val_pics: list[np.ndarray] = []
@@ -101,6 +103,21 @@ class OPAModule(L.LightningModule):
     def _elapsed(self) -> float | None:
         timer = next((c for c in self.trainer.callbacks if isinstance(c, L.pytorch.callbacks.Timer)), None)
         return timer.time_elapsed("train") if timer is not None else None
+
+    def _anneal(self) -> float:
+        """optim.anneal's factor on every learning rate now: 1 until the last ``anneal`` of the run's training
+        time (else of its max_steps), then falling linearly to 0 at its end; 1 when nothing bounds the run."""
+        a = self.cfg.optim.anneal
+        if a <= 0:
+            return 1.0
+        elapsed = self._elapsed()
+        if self.train_seconds and elapsed is not None:
+            done = elapsed / self.train_seconds
+        elif self.cfg.max_steps > 0:
+            done = self.global_step / self.cfg.max_steps
+        else:
+            return 1.0
+        return min(1.0, max(0.0, 1.0 - done) / a)
 
     def _stage_over(self, stage: int) -> bool:
         """Cached stage ``stage``'s budget is spent: its share of the wall time, of the steps, or its epochs."""
@@ -314,8 +331,12 @@ class OPAModule(L.LightningModule):
             groups.append({"params": list(self.model.segmenter.parameters()), "lr": oc.lr_segmenter,
                            "name": "segmenter"})
         opt = torch.optim.Adam(groups)
-        sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=oc.decay)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+        if oc.anneal <= 0:
+            sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=oc.decay)
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+        # Set after every step: the epoch's decay times how much of the budget is left.
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: oc.decay ** self.current_epoch * self._anneal())
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
         if self.cfg.optim.grad_clip > 0:
@@ -471,6 +492,7 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
                                  1: cfg.staged.share * max_seconds - cache_seconds}
             max_seconds = train_seconds
 
+    module.train_seconds = max_seconds
     # last.ckpt after every epoch (monitoring the step count, which always grows), and
     # best.ckpt by val MSE when there is a val split.
     callbacks: list[L.Callback] = [L.pytorch.callbacks.ModelCheckpoint(

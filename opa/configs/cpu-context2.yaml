@@ -21,3 +21,6 @@ model:
   dynamics: {velocity: true, inertia: true, interaction: attention, reduce: 32, width: 32, inputs: mask,
              features: carry}
   loss: {pred_trains_dynamics: false, box_loss: l1, con_box: 3.0}
+# cpu.yaml's learning-rate anneal was measured on one input frame only; here half the time is the dynamics stage,
+# so it would anneal stage 1 from its first step. Off until measured.
+optim: {anneal: 0.0}

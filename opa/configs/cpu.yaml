@@ -96,7 +96,13 @@ val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 
 # wandered 0.0068-0.0092 between epochs and the test score of the last weights 0.83-0.99 x copy-last by seed; with
 # it, on the same data, segmenter and 7 minutes (share 1.0 as above), OPA's two seeds 0.877 / 0.879 own test and
 # 0.821 / 0.807 unseen look (without: 0.917 / 0.861, 0.865 / 0.825).
-optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99, ema: 0.98}
+# anneal 0.5: over the second half of the training time every learning rate falls linearly to zero. Two 7-minute
+# runs of one seed that differed only in where they stopped (278 and 301 steps of the same batches) scored 0.818 /
+# 0.768 and 0.869 / 0.852 x copy-last own test / unseen look: at a constant rate the last weights wander by more
+# than the budget's steps buy. Annealed, on the same data, segmenter and 7 minutes (2-core float32 host, two seeds,
+# docs/results.md, fourteenth session): 0.863 / 0.819 own, 0.790 / 0.753 unseen against 0.870 / 0.869 and
+# 0.826 / 0.852 (322 / 285 steps against 322 / 301).
+optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99, ema: 0.98, anneal: 0.5}
 # Without --segmenter, the segmenter is pre-trained first with configs/pretrain-seg-cpu.yaml's settings
 # (read from that file: one copy of them).
 pretrain: {include: pretrain-seg-cpu.yaml}

@@ -22,7 +22,7 @@ from collections import defaultdict
 import torch
 
 from opa import config as config_lib
-from opa.model import OPA
+from opa.model import OPA, select_entities
 from opa.training.cache import find_objects
 from opa.training.train import TrainConfig, build_model, uses_segmenter, with_machine_precision
 
@@ -46,7 +46,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=None, help="clips per step (default: the config's, for both)")
     ap.add_argument("--valid", type=int, default=None,
                     help="objects per clip frame in the stage-1 and dynamics-stage batches (default: what the "
-                         "random-init segmenter finds on noise, usually every slot); D and G work on those only")
+                         "random-init segmenter finds on noise, often none over model.min_score); D and G work on "
+                         "those only, so give the data's (the quickstart's: 4)")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     cfg = with_machine_precision(config_lib.load(TrainConfig, args.config, args.overrides))
@@ -127,8 +128,8 @@ def main() -> None:
           f"stage), {cfg.model.segmenter.backbone} segmenter, D interaction {cfg.model.dynamics.interaction}, "
           f"width {cfg.model.dynamics.width}, reduce {cfg.model.dynamics.reduce}, precision {cfg.precision}, "
           f"{torch.get_num_threads()} threads")
-    # An entity is one of the top N detections scoring at least model.min_score (opa.model.select_entities).
-    found = (objects.scores[:, 0] >= cfg.model.min_score).sum(-1).clamp(max=cfg.model.entities).float().mean()
+    found = select_entities(objects.detections(0), cfg.model.entities, size, cfg.model.dynamics.patch_size,
+                            cfg.model.min_score).valid.sum(1).float().mean()
     print(f"stage 1 and dynamics stage: {found:.1f} of the {cfg.model.entities} entity slots of a clip hold an "
           f"object (--valid)")
     print(f"{'':<14}{'batch':>6}{'s/step':>9}{'steps/s':>9}{'clips/s':>9}")

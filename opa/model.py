@@ -446,8 +446,8 @@ class OPA(nn.Module):
         camera's motion since ``image``, which moves the image, the source boxes and D's boxes
         (D's own state stays in ``image``'s coordinates). ``hold`` (pixels; model.hold_below): an entity whose
         drawn box moved less than that from ``source``'s is drawn exactly at it, its pixels ``image``'s own.
-        ``drawn``: the output of an earlier step from the same ``image`` and ``source`` with no ``cam``, whose
-        input masks and inpainting G takes rather than computes again.
+        ``drawn``: the output of an earlier step from the same ``image`` and ``source``, whose input masks and
+        inpainting G takes rather than computes again (not with ``cam``, which moves them).
         """
         source = state if source is None else source
         nxt = self.advance(state)
@@ -598,10 +598,10 @@ class OPA(nn.Module):
         for k in range(1, steps + 1):
             if self.cfg.copy_from == "input":
                 # Every step draws from the same frame and entities: G's input masks and inpainting are
-                # computed at the first.
+                # computed at the first (and where the camera moves, at every step: see step).
                 state, out = self.step(real, state, source=first, scale=1.0 if scales is None else scales[k - 1],
                                        cam=None if cams is None else cams[k - 1], hold=hold * k,
-                                       drawn=outs[0] if outs and cams is None else None)
+                                       drawn=outs[0] if outs else None)
             else:
                 state, out = self.step(image, state)
             if on_step is not None:

@@ -64,9 +64,9 @@ def test_the_two_context_frame_preset_is_the_cpu_config_with_two_frames_and_the_
     relational = {"model.dynamics.interaction", "model.dynamics.reduce", "model.dynamics.width",
                   "model.dynamics.inputs", "model.dynamics.features", "model.loss.pred_trains_dynamics",
                   "model.loss.box_loss", "model.loss.con_box", "staged.dynamics_share"}
-    # and no learning-rate anneal, which was measured with one input frame only
-    assert _differ(two, cpu) == frames | relational | {"optim.anneal"}
-    assert two["optim"]["anneal"] == 0 < cpu["optim"]["anneal"]
+    assert _differ(two, cpu) == frames | relational
+    # the learning-rate anneal is cpu.yaml's: it covers stage 1, after the dynamics stage's half
+    assert two["optim"]["anneal"] == cpu["optim"]["anneal"] > 0
     # the input frame (and so the predicted frames 6, 8, 10) stays the one-frame preset's
     v = two["val_clips"]
     assert v["start"] + (v["context"] - 1) * v["stride"] == cpu["val_clips"]["start"] == 4

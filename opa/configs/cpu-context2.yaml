@@ -21,6 +21,7 @@ model:
   dynamics: {velocity: true, inertia: true, interaction: attention, reduce: 32, width: 32, inputs: mask,
              features: carry}
   loss: {pred_trains_dynamics: false, box_loss: l1, con_box: 3.0}
-# cpu.yaml's learning-rate anneal was measured on one input frame only; here half the time is the dynamics stage,
-# so it would anneal stage 1 from its first step. Off until measured.
-optim: {anneal: 0.0}
+# cpu.yaml's learning-rate anneal (0.5: the rates fall linearly to zero over the second half of the training time,
+# here all of stage 1, as the dynamics stage takes the first half) kept. On runs/qs27's data and segmenter, 7
+# minutes, two seeds, base and annealed alternated (slow float32 host, docs/results.md, fifteenth session): MSE /
+# copy-last 0.789 / 0.758 -> 0.773 / 0.739 own test, 0.763 / 0.817 -> 0.671 / 0.689 unseen look.

@@ -32,6 +32,9 @@ staged: {share: 1.0, epoch_steps: 50, cache: {bf16: auto, max_share: 0.25}}
 model:
   # The one pre-training trains (configs/pretrain-seg-cpu.yaml includes the same file).
   segmenter: {include: segmenter-cpu.yaml}
+  # interaction none (the paper's independent entities): on one frame, 7 minutes, runs/qs27's data and segmenter,
+  # two seeds (docs/results.md, fifteenth session), MSE / copy-last own test / unseen look: none 0.846 / 0.778,
+  # mean 0.862 / 0.825, attention 0.799 / 0.809 (better on the look it trained on, not on the one it never saw).
   dynamics: {latent: 64, hidden: 64, layers: 4}
   # Each object and its mask are drawn straight from the last real frame by one warp from its box to the
   # predicted one (appearance warp; F's correction on top), the masks sharpened on the frame's edges (guided)

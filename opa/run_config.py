@@ -176,6 +176,15 @@ class CacheConfig:
         False, "run the segmenter under bfloat16 autocast while caching: about 2.5 x faster on a CPU with bf16 "
         "units (bench/segmenter.py), slower on one without; auto: where the machine has them. The cached arrays "
         "stay float32/float16")
+    window: int = option(
+        0, "cached frames a training video holds at most (0: all the clips can read): the window of that many "
+        "consecutive cached frames where the flow saw most move (the pseudo labels' masks, summed), the first one "
+        "where nothing moved. With max_share bounding the time, a cache of long recordings then holds as many "
+        "videos, hence as many falls, as one of short ones, rather than a few videos' resting tails")
+
+    def __post_init__(self) -> None:
+        if self.window < 0:
+            raise ValueError(f"staged.cache.window is a number of cached frames, at least 0, got {self.window}")
 
 
 @dataclass

@@ -120,6 +120,41 @@ def test_bf16_cache_holds_close_detections_under_its_own_key(tiny_labels, segmen
     assert (top_a - top_b).abs().median() < 2.0  # pixels at 64 px: bf16 moves a box by little
 
 
+def test_motion_window_is_where_most_moved():
+    frames = [0, 2, 4, 6, 8, 10]
+    moving = {0: 0.0, 2: 0.1, 4: 0.3, 6: 0.3, 8: 0.0, 10: 0.2}
+    assert cache_mod.motion_window(frames, 2, moving) == [4, 6]
+    assert cache_mod.motion_window(frames, 3, moving) == [2, 4, 6]
+    assert cache_mod.motion_window(frames, 2, None) == [0, 2]  # nothing seen moving: the earliest
+    assert cache_mod.motion_window(frames, 6, moving) == frames and cache_mod.motion_window(frames, 0, moving) == frames
+
+
+def test_cache_window_holds_each_training_videos_motion(tiny_labels, segmenter_run, tmp_path):
+    """staged.cache.window: each training video keeps the window of frames where its pseudo labels moved most
+    (validation videos all of theirs), clips start only inside it, and other labels make another cache."""
+    from opa.data.coco import moving_share
+
+    model = _model(segmenter_run)
+    moving = moving_share(read_json(tiny_labels / "labels" / "pseudo_train.json"))
+    folder = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=2, window=3), log=QUIET, moving=moving)
+    index = read_json(folder / "index.json")
+    assert index["complete"]
+    for v in index["videos"]:
+        every_other = list(range(0, v["num_frames"], 2))
+        if v["split"] == "train":
+            assert v["frames"] == cache_mod.motion_window(every_other, 3, moving[v["name"]]) and len(v["frames"]) == 3
+        else:
+            assert v["frames"] == every_other
+    assert any(v["frames"][0] > 0 for v in index["videos"] if v["split"] == "train")  # not just the first frames
+    clips = CachedClips(folder, "train", ClipConfig(size=64, starts="random", stride=2, context=1, horizon=2))
+    for name, rows, starts in clips.items:
+        kept = next(v["frames"] for v in index["videos"] if v["name"] == name)
+        assert starts == [kept[0]]  # a 3-frame clip fits the 3-frame window once
+    flat = {name: {f: 0.0 for f in shares} for name, shares in moving.items()}
+    assert build_cache(model, tiny_labels, tmp_path / "flat", CacheConfig(every=2, window=3), log=QUIET,
+                       moving=flat).name != folder.name
+
+
 def test_cache_key_follows_the_segmenter_and_stale_caches_go(tiny_labels, segmenter_run, tmp_path):
     model = _model(segmenter_run)
     cfg = CacheConfig(every=3)

@@ -73,8 +73,10 @@ def _frames_key(clips: ClipConfig) -> dict[str, Any]:
 
 
 def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
-              clips: Mapping[str, Sequence[ClipConfig]] | None = None) -> str:
-    """A digest of everything the cached arrays depend on."""
+              clips: Mapping[str, Sequence[ClipConfig]] | None = None,
+              windows: Mapping[str, Sequence[int]] | None = None) -> str:
+    """A digest of everything the cached arrays depend on (``windows``: the frames ``cfg.window`` kept of each
+    training video)."""
     h = hashlib.sha256()
     for name, tensor in sorted(model.segmenter.state_dict().items()):
         h.update(name.encode())
@@ -89,6 +91,8 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
         settings["movers"] = {"min_score": model.cfg.min_score, "limit": model.cfg.entities}
     if clips is not None:
         settings["clips"] = {split: [_frames_key(c) for c in cs] for split, cs in sorted(clips.items())}
+    if cfg.window:  # keys of caches made before the option existed stay valid
+        settings["window"] = {"frames": cfg.window, "kept": {name: list(f) for name, f in sorted((windows or {}).items())}}
     h.update(json.dumps(settings, sort_keys=True).encode())
     h.update(manifest.read_bytes())
     return h.hexdigest()[:16]
@@ -102,6 +106,18 @@ def _frames_of(rec: store.VideoRecord, every: int, clips: Sequence[ClipConfig] |
         return list(frames)
     used = {f for c in clips for s in valid_starts(rec.num_frames, c) for f in clip_indices(s, c)}
     return [f for f in frames if f in used]
+
+
+def motion_window(frames: list[int], window: int, moving: Mapping[int, float] | None) -> list[int]:
+    """The ``window`` consecutive entries of ``frames`` whose summed moving share (``moving``: frame -> share of
+    the frame the flow saw move, :func:`opa.data.coco.moving_share`) is largest, the earliest of equals; all of
+    ``frames`` when there are no more than ``window`` (``staged.cache.window``)."""
+    if window <= 0 or len(frames) <= window:
+        return frames
+    share = np.array([(moving or {}).get(f, 0.0) for f in frames])
+    sums = np.convolve(share, np.ones(window), mode="valid")
+    first = int(np.argmax(sums > sums.max() - 1e-12))
+    return frames[first:first + window]
 
 
 def cache_order(videos: list[store.VideoRecord], splits: tuple[str, ...]) -> list[store.VideoRecord]:
@@ -157,12 +173,15 @@ def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | Non
 
 
 def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig, log: Callable[[str], None] = print,
-                max_seconds: float | None = None, clips: Mapping[str, Sequence[ClipConfig]] | None = None) -> Path:
+                max_seconds: float | None = None, clips: Mapping[str, Sequence[ClipConfig]] | None = None,
+                moving: Mapping[str, Mapping[int, float]] | None = None) -> Path:
     """Run the segmenter (eval mode) over the cached frames of ``cfg.splits``; returns the cache folder.
 
     A complete cache with the same key is reused as it is; caches of other keys in
     ``run/cache`` are removed (they belong to a segmenter that no longer exists).
     ``max_seconds`` bounds this build: past it, the cache is left partial (see the module's doc).
+    With ``cfg.window`` a training video keeps only its :func:`motion_window` of the frames, placed by
+    ``moving`` (per video, :func:`opa.data.coco.moving_share` of the training split's pseudo labels).
     """
     root = Path(root)
     if not cfg.every or cfg.every < 1:
@@ -170,7 +189,17 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
     if cfg.bf16 == "auto":
         cfg = replace(cfg, bf16=bf16_native())
     st = store.Store(root)
-    key = cache_key(model, root / "manifest.json", cfg, clips)
+    videos = cache_order([rec for split in cfg.splits for rec in st.videos(split)], tuple(cfg.splits))
+    if not videos:
+        raise ValueError(f"{root}: no videos in splits {', '.join(cfg.splits)} to cache")
+    # A video shorter than every clip the stages read has nothing to cache and is left out.
+    listed = [(rec, _frames_of(rec, cfg.every, None if clips is None else clips.get(rec.split))) for rec in videos]
+    if cfg.window:
+        listed = [(rec, motion_window(frames, cfg.window, (moving or {}).get(rec.name)) if rec.split == "train"
+                   else frames) for rec, frames in listed]
+    # The windows follow the pseudo labels, which the key does not otherwise read.
+    windows = {rec.name: frames for rec, frames in listed if rec.split == "train"} if cfg.window else None
+    key = cache_key(model, root / "manifest.json", cfg, clips, windows)
     top = Path(run) / "cache"
     folder = top / key
     if (folder / "index.json").is_file() and read_json(folder / "index.json").get("complete"):
@@ -181,11 +210,6 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
                 log(f"{stale}: a cache of another segmenter or dataset, removed")
                 shutil.rmtree(stale)
     folder.mkdir(parents=True, exist_ok=True)
-    videos = cache_order([rec for split in cfg.splits for rec in st.videos(split)], tuple(cfg.splits))
-    if not videos:
-        raise ValueError(f"{root}: no videos in splits {', '.join(cfg.splits)} to cache")
-    # A video shorter than every clip the stages read has nothing to cache and is left out.
-    listed = [(rec, _frames_of(rec, cfg.every, None if clips is None else clips.get(rec.split))) for rec in videos]
     listed = [(rec, frames) for rec, frames in listed if frames]
     if not listed:  # only with clips: every video has a frame 0
         spans = ", ".join(f"{split}: {max(c.span for c in cs)} frames" for split, cs in (clips or {}).items())

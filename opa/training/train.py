@@ -430,8 +430,11 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     # clips.starts: motion weighs each training clip by what the flow saw move in it (the pseudo labels), for every
     # method alike; the baselines read the file for that alone.
     label_path = label_file(root, "train")
-    moving = (moving_share(read_json(label_path)) if cfg.clips.starts == "motion" and label_path.is_file()
-              else None)
+    # staged.cache.window places each training video's cached window by the same motion.
+    shares = (moving_share(read_json(label_path))
+              if (cfg.clips.starts == "motion" or (cfg.schedule == "staged" and cfg.staged.cache.window))
+              and label_path.is_file() else None)
+    moving = shares if cfg.clips.starts == "motion" else None
     train_ds = ClipDataset(root, "train", cfg.clips, with_gt=with_gt, seed=cfg.seed, labels=labels, moving=moving)
     if len(train_ds) == 0:
         raise ValueError(f"{root}: no training clips (videos too short for {cfg.clips})")
@@ -454,8 +457,17 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         assert isinstance(module.model, OPA)
         bound = (cfg.staged.cache.max_share * max_seconds
                  if cfg.staged.cache.max_share is not None and max_seconds is not None else None)
+        window = cfg.staged.cache.window
+        if window:
+            need = max((c.length - 1) * c.stride // cache_every(cfg) + 1 for c in cached_clips(cfg)["train"])
+            if window < need:
+                raise ValueError(f"staged.cache.window={window}: a training clip reads {need} cached frames, so a "
+                                 f"window must hold at least that many")
+            if shares is None:
+                log(f"{label_path}: no pseudo labels, so staged.cache.window keeps each training video's first "
+                    f"{window} cached frames")
         cache = build_cache(module.model, root, out, replace(cfg.staged.cache, every=cache_every(cfg)), log=log,
-                            max_seconds=bound, clips=cached_clips(cfg))
+                            max_seconds=bound, clips=cached_clips(cfg), moving=shares)
         index = read_json(cache / "index.json")
         cache_seconds = float(index["seconds"])
         run_info["cache"] = {"folder": str(cache), "seconds": cache_seconds, "complete": bool(index["complete"]),

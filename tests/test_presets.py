@@ -72,6 +72,22 @@ def test_the_two_context_frame_preset_is_the_cpu_config_with_two_frames_and_the_
     assert v["start"] + (v["context"] - 1) * v["stride"] == cpu["val_clips"]["start"] == 4
 
 
+def test_the_cpu_cache_window_leaves_the_quickstarts_videos_whole():
+    """staged.cache.window spreads the cache over long recordings only: every frame the CPU presets' clips read
+    of one of the quickstart's videos stays cached."""
+    from opa.data.store import VideoRecord
+    from opa.training.cache import cached_frames, motion_window
+    from opa.training.train import cache_every, cached_clips
+
+    frames = QuickstartConfig().simulate.frames
+    for preset in ("cpu.yaml", "cpu-context2.yaml"):
+        cfg = config_lib.load(TrainConfig, preset)
+        assert cfg.staged.cache.window > 0
+        video = VideoRecord(name="v", split="train", num_frames=frames, height=224, width=224, has_gt=False)
+        read = cached_frames(video, cache_every(cfg), cached_clips(cfg)["train"])
+        assert motion_window(read, cfg.staged.cache.window, {f: float(f) for f in read}) == read
+
+
 def test_movers_with_a_moving_camera_is_refused():
     with pytest.raises(ValueError, match="model.movers=false or model.camera=still"):
         config_lib.load(TrainConfig, "cpu-context2.yaml", ["model.camera=affine", "model.copy_from=input"])

@@ -28,7 +28,13 @@ precision: auto
 # at 4 x a cached step's cost, so every step after caching is a cached one. Same data, segmenter and 7 minutes,
 # two seeds (docs/results.md, seventh session): OPA 347 -> 370 steps, MSE / copy-last 0.910 -> 0.889 own test and
 # 0.842 -> 0.845 unseen look. configs/paper.yaml keeps the joint stage (its segmenter trains).
-staged: {share: 1.0, epoch_steps: 50, cache: {bf16: auto, max_share: 0.25}}
+# cache.window 8: each training video keeps the 8 cached frames (16 video frames at stride 2) where its pseudo labels
+# saw most move. The quickstart's 16-frame videos have just 8 (nothing changes there); on 200 videos of 32 frames the
+# 105 s bound then held 97-106 training videos rather than 41-51 whole ones, half of their frames at rest, and OPA's
+# 7 minutes on the 200-video quickstart's data and segmenter went from 1.026 / 0.978 to 0.918 / 0.919 x copy-last on
+# its test split and from 1.049 / 0.971 to 0.843 / 0.973 on the unseen look, seeds 0 / 1 (docs/results.md, sixteenth
+# session).
+staged: {share: 1.0, epoch_steps: 50, cache: {bf16: auto, max_share: 0.25, window: 8}}
 model:
   # The one pre-training trains (configs/pretrain-seg-cpu.yaml includes the same file).
   segmenter: {include: segmenter-cpu.yaml}

@@ -98,7 +98,7 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
     return h.hexdigest()[:16]
 
 
-def _frames_of(rec: store.VideoRecord, every: int, clips: Sequence[ClipConfig] | None = None) -> list[int]:
+def cached_frames(rec: store.VideoRecord, every: int, clips: Sequence[ClipConfig] | None = None) -> list[int]:
     """The frames cached of a video: every ``every``-th, or with ``clips`` only those some clip of theirs reads
     (fixed starts read 4 of a 16-frame video's 8 even frames: caching the rest would take half the bound)."""
     frames = range(0, rec.num_frames, every)
@@ -193,7 +193,7 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
     if not videos:
         raise ValueError(f"{root}: no videos in splits {', '.join(cfg.splits)} to cache")
     # A video shorter than every clip the stages read has nothing to cache and is left out.
-    listed = [(rec, _frames_of(rec, cfg.every, None if clips is None else clips.get(rec.split))) for rec in videos]
+    listed = [(rec, cached_frames(rec, cfg.every, None if clips is None else clips.get(rec.split))) for rec in videos]
     if cfg.window:
         listed = [(rec, motion_window(frames, cfg.window, (moving or {}).get(rec.name)) if rec.split == "train"
                    else frames) for rec, frames in listed]

@@ -150,6 +150,10 @@ def test_cache_window_holds_each_training_videos_motion(tiny_labels, segmenter_r
     for name, rows, starts in clips.items:
         kept = next(v["frames"] for v in index["videos"] if v["name"] == name)
         assert starts == [kept[0]]  # a 3-frame clip fits the 3-frame window once
+    train_clip = ClipConfig(size=64, starts="random", stride=2, context=1, horizon=2)  # 3 cached frames
+    with pytest.raises(ValueError, match="staged.cache.window=2: a training clip reads 3 cached frames"):
+        build_cache(model, tiny_labels, tmp_path / "short", CacheConfig(every=2, window=2), log=QUIET,
+                    moving=moving, clips={"train": [train_clip]})
     flat = {name: {f: 0.0 for f in shares} for name, shares in moving.items()}
     assert build_cache(model, tiny_labels, tmp_path / "flat", CacheConfig(every=2, window=3), log=QUIET,
                        moving=flat).name != folder.name

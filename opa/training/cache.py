@@ -92,7 +92,8 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
     if clips is not None:
         settings["clips"] = {split: [_frames_key(c) for c in cs] for split, cs in sorted(clips.items())}
     if cfg.window:  # keys of caches made before the option existed stay valid
-        settings["window"] = {"frames": cfg.window, "kept": {name: list(f) for name, f in sorted((windows or {}).items())}}
+        kept = {name: list(frames) for name, frames in sorted((windows or {}).items())}
+        settings["window"] = {"frames": cfg.window, "kept": kept}
     h.update(json.dumps(settings, sort_keys=True).encode())
     h.update(manifest.read_bytes())
     return h.hexdigest()[:16]
@@ -186,6 +187,11 @@ def build_cache(model: OPA, root: str | Path, run: str | Path, cfg: CacheConfig,
     root = Path(root)
     if not cfg.every or cfg.every < 1:
         raise ValueError(f"cache.every must be a positive frame step, got {cfg.every}")
+    # A window must hold a whole training clip, or the cache would hold no clip at all.
+    need = max(((c.span - 1) // cfg.every + 1 for c in (clips or {}).get("train", ())), default=0)
+    if cfg.window and cfg.window < need:
+        raise ValueError(f"staged.cache.window={cfg.window}: a training clip reads {need} cached frames, so a "
+                         f"window must hold at least that many")
     if cfg.bf16 == "auto":
         cfg = replace(cfg, bf16=bf16_native())
     st = store.Store(root)

@@ -457,15 +457,9 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         assert isinstance(module.model, OPA)
         bound = (cfg.staged.cache.max_share * max_seconds
                  if cfg.staged.cache.max_share is not None and max_seconds is not None else None)
-        window = cfg.staged.cache.window
-        if window:
-            need = max((c.length - 1) * c.stride // cache_every(cfg) + 1 for c in cached_clips(cfg)["train"])
-            if window < need:
-                raise ValueError(f"staged.cache.window={window}: a training clip reads {need} cached frames, so a "
-                                 f"window must hold at least that many")
-            if shares is None:
-                log(f"{label_path}: no pseudo labels, so staged.cache.window keeps each training video's first "
-                    f"{window} cached frames")
+        if cfg.staged.cache.window and shares is None:
+            log(f"{label_path}: no pseudo labels, so staged.cache.window keeps each training video's first "
+                f"{cfg.staged.cache.window} cached frames")
         cache = build_cache(module.model, root, out, replace(cfg.staged.cache, every=cache_every(cfg)), log=log,
                             max_seconds=bound, clips=cached_clips(cfg), moving=shares)
         index = read_json(cache / "index.json")

@@ -174,8 +174,14 @@ def build_report(run: str | Path, out: str | Path | None = None) -> Path:
         rows = [[when, name, f"{ev[when][name]['objects']}", fmt(ev[when][name]["box"]["AP50"], 3),
                  fmt(ev[when][name]["mask"]["AP"], 3), fmt(ev[when][name]["mask"]["AP50"], 3)]
                 for when in ("before", "after") if when in ev for name in ("all", "static", "moving")]
-        parts.append(f"<p>COCO AP on the {html.escape(ev['split'])} split against ground truth:</p>"
-                     + _table(["", "objects", "count", "box AP50", "mask AP", "mask AP50"], rows))
+        if rows:
+            parts.append(f"<p>COCO AP on the {html.escape(ev['split'])} split against ground truth:</p>"
+                         + _table(["", "objects", "count", "box AP50", "mask AP", "mask AP50"], rows))
+        if "motion_recall" in ev:  # needs no ground truth
+            mr = ev["motion_recall"]
+            parts.append(f"<p>Of the val split's {mr['masks']} motion masks (pseudo labels on {mr['frames']} frames) "
+                         "the segmenter finds, by detection score (OPA's entities are those above model.min_score):</p>"
+                         + _table(["score at least", *mr["recall"]], [["found", *[fmt(v, 2) for v in mr["recall"].values()]]]))
         rounds = [e for e in ev.get("rounds", []) if "after" in e]
         if len(rounds) > 1:  # self-training: what each round added and what it gave
             rows = [[f"{e['round']}", f"{e.get('self_training', {}).get('added', 0)}", f"{e['train_images']}",

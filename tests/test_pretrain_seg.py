@@ -31,6 +31,10 @@ def test_pretrain_writes_segmenter_scores_and_figures_then_resumes(tiny_labels, 
         assert ev[when]["all"]["objects"] == ev[when]["static"]["objects"] + ev[when]["moving"]["objects"] > 0
     assert report["mask_AP50"] == ev["after"]["all"]["mask"]["AP50"]
     assert any("after training" in m for m in messages)
+    # What the flow saw move in the val video, found by score: no ground truth read, fewer at higher scores.
+    found = list(ev["motion_recall"]["recall"].values())
+    assert ev["motion_recall"]["masks"] > 0 and all(0 <= r <= 1 for r in found) and found == sorted(found, reverse=True)
+    assert any("motion masks on" in m for m in messages)
     assert len(list((out / "viz").glob("detections_*.png"))) == 2 and (out / "viz" / "index.html").is_file()
     assert config_lib.load(PretrainSegConfig, out / "config.yaml") == _cfg()
     assert (out / "logs" / "version_0" / "metrics.csv").read_text().count("train/L_seg") >= 1
@@ -100,6 +104,7 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
     assert st["added"] == sum(a["source"] == "self" for a in labels["annotations"]) == ev["rounds"][1]["self_training"]["added"]
     assert (out / "segmenter.pt").read_bytes() == (out / "round2" / "segmenter.pt").read_bytes()
     assert report["mask_AP50"] == ev["after"]["all"]["mask"]["AP50"] == ev["rounds"][1]["mask_AP50"]
+    assert report["motion_recall"] == ev["motion_recall"] == ev["rounds"][1]["motion_recall"]
     assert torch.load(out / "round2" / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 2
     curve = json.loads((out / "round1" / "ap_curve.json").read_text())
     assert [p["step"] for p in curve["points"]] == [2, 4] and curve["frames"] == 3

@@ -113,3 +113,31 @@ def test_perfect_detector_scores_one(tiny_sim):
 
     r = evaluate_detector(oracle, tiny_sim, gt, size=32, batch_size=3, progress=False)
     assert r["all"]["box"]["AP50"] > 0.95 and r["all"]["mask"]["AP50"] > 0.9
+
+
+def test_motion_recall_counts_the_motion_masks_found_at_each_score(tmp_path):
+    """opa pretrain-seg's annotation-free score: a motion mask counts as found at score s when a detection
+    scoring at least s overlaps it (mask IoU >= 0.5); a frame without motion masks counts for nothing."""
+    from opa.evaluation.segmentation import motion_recall
+    from opa.io import write_image
+
+    a, b = _square(64, 4, 4, 28, 28), _square(64, 36, 36, 60, 60)
+    for name in ("f0.png", "f1.png"):
+        write_image(tmp_path / name, np.zeros((64, 64, 3), np.uint8))
+    labels = {"images": [{"id": 1, "file_name": "f0.png", "width": 64, "height": 64},
+                         {"id": 2, "file_name": "f1.png", "width": 64, "height": 64}],
+              "annotations": [{"id": k, "image_id": 1, "category_id": 1, "segmentation": encode_mask(m),
+                               "area": int(m.sum()), "bbox": [0, 0, 1, 1], "iscrowd": 0} for k, m in ((1, a), (2, b))]}
+    # a found at 0.85, b only at 0.6, and a confident detection of nothing the flow marked.
+    det = SimpleNamespace(boxes=torch.tensor([[4.0, 4.0, 28.0, 28.0], [36.0, 36.0, 60.0, 60.0], [0.0, 40.0, 20.0, 60.0]]),
+                          scores=torch.tensor([0.85, 0.6, 0.99]), masks=torch.ones(3, 28, 28))
+    seen = []
+
+    def detect(images):
+        seen.append(len(images))
+        return [det for _ in images]
+
+    r = motion_recall(detect, tmp_path, labels, size=64, scores=(0.5, 0.8, 0.9))
+    assert seen == [1]  # only the frame with motion masks is run
+    assert r["frames"] == 1 and r["masks"] == 2
+    assert r["recall"] == {"0.5": 1.0, "0.8": 0.5, "0.9": 0.0}

@@ -111,6 +111,54 @@ def evaluate_detector(detect: Detector, root: str | Path, gt: dict[str, Any], si
     return {**coco_ap(gt, results), "detections": len(results)}
 
 
+MOTION_RECALL_SCORES = (0.5, 0.7, 0.8, 0.9, 0.95)
+
+
+@torch.no_grad()
+def motion_recall(detect: Detector, root: str | Path, labels: dict[str, Any], size: int,
+                  scores: tuple[float, ...] = MOTION_RECALL_SCORES, batch_size: int = 8,
+                  progress: bool = True) -> dict[str, Any]:
+    """The share of ``labels``' masks (pseudo labels: what the optical flow saw move, no annotation read) that a
+    detection scoring at least s overlaps with mask IoU >= 0.5, for each s in ``scores``; over the frames that
+    have a mask. It needs no ground truth, so it is there for any videos. It sorts segmenters by what OPA gets
+    from them where mask AP against the ground truth does not: OPA's entities are the detections above
+    ``model.min_score``, and a segmenter that finds the moving objects only below it leaves them unmoved
+    (docs/results.md, seventeenth session)."""
+    from pycocotools import mask as mask_utils
+    from tqdm import tqdm
+
+    by_image: dict[int, list[Any]] = {}
+    for a in labels["annotations"]:
+        if not a.get("iscrowd", 0):
+            by_image.setdefault(a["image_id"], []).append(a["segmentation"])
+    images = [im for im in labels["images"] if im["id"] in by_image]
+    found = np.zeros(len(scores), int)
+    total = 0
+    starts = range(0, len(images), batch_size)
+    for s in tqdm(starts, desc="motion recall", unit="batch", disable=None if progress else True):
+        chunk = images[s:s + batch_size]
+        dets = detect(torch.stack([load_image(root, im["file_name"], size) for im in chunk]))
+        results = detections_to_coco(dets, [im["id"] for im in chunk], size, chunk[0]["height"], chunk[0]["width"])
+        for im in chunk:
+            masks = by_image[im["id"]]
+            total += len(masks)
+            mine = [r for r in results if r["image_id"] == im["id"]]
+            if not mine:
+                continue
+            iou = mask_utils.iou([r["segmentation"] for r in mine], masks, [0] * len(masks))  # (detections, masks)
+            score = np.array([r["score"] for r in mine])
+            for k, t in enumerate(scores):
+                found[k] += int((iou[score >= t] >= 0.5).any(axis=0).sum()) if (score >= t).any() else 0
+    return {"frames": len(images), "masks": total,
+            "recall": {f"{t:g}": (float(found[k] / total) if total else None) for k, t in enumerate(scores)}}
+
+
+def format_motion_recall(report: dict[str, Any]) -> str:
+    """One line: the share of the motion masks found at each score."""
+    shares = ", ".join(f"{r:.2f} at >= {t}" for t, r in report["recall"].items() if r is not None)
+    return f"{report['masks']} motion masks on {report['frames']} frames found: {shares or 'none to find'}"
+
+
 def format_ap(report: dict[str, Any], title: str = "") -> str:
     lines = [title] if title else []
     lines.append(f"{'objects':<8} {'count':>6} {'box AP':>7} {'box AP50':>9} {'mask AP':>8} {'mask AP50':>10}")

@@ -29,7 +29,8 @@ from opa import config as config_lib
 from opa.data.augment import Augmented
 from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco, load_image
 from opa.data.store import Store
-from opa.evaluation.segmentation import binary_masks, evaluate_detector, format_ap, mean_ap
+from opa.evaluation.segmentation import (binary_masks, evaluate_detector, format_ap, format_motion_recall, mean_ap,
+                                        motion_recall)
 from opa.checkpoint import read_torch_file
 from opa.io import atomic_torch_save, atomic_write_bytes, atomic_write_json, read_image, read_json, write_image
 from opa.run_config import PretrainSegConfig, with_machine_precision  # noqa: F401 (PretrainSegConfig re-exported)
@@ -267,11 +268,22 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
                       out / "segmenter.pt")
     if gt is not None:
         report["after"] = evaluate_detector(detect_fn(seg, cfg.precision), root, gt, size)
+    if val is not None and val.anns and any(val.anns.values()):
+        # No annotation needed: how many of what the flow saw move in the val videos the segmenter finds, by score.
+        labels = read_json(val_path)
+        report["motion_recall"] = motion_recall(
+            detect_fn(seg, cfg.precision), root,
+            gt_subset(labels, evenly_spaced([im for im in labels["images"] if val.anns.get(im["id"])],
+                                            cfg.eval_frames or None)), size)
+    if gt is not None or "motion_recall" in report:
         atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, **report})
+    if gt is not None:
         log(format_ap(report["before"], f"before training ({cfg.eval_split}, {report['before']['images']} frames)"))
         log(format_ap(report["after"], f"after training ({cfg.eval_split})"))
     else:
         log(f"{root}: no ground truth in the {cfg.eval_split} split, so no AP is computed")
+    if "motion_recall" in report:
+        log(f"{val_path}: {format_motion_recall(report['motion_recall'])}")
     if viz_images:
         with torch.no_grad():
             imgs = torch.stack([load_image(root, im["file_name"], size) for im in viz_images])
@@ -298,6 +310,8 @@ def _round_entry(r: int, report: dict[str, Any], labels: Path, steps: int, secon
                              "train_images": report["train_images"], "mask_AP50": report.get("mask_AP50")}
     if "after" in report:
         entry["after"] = report["after"]
+    if "motion_recall" in report:
+        entry["motion_recall"] = report["motion_recall"]
     if self_training is not None:
         entry["self_training"] = self_training
     return entry
@@ -310,7 +324,9 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
     in ``out/round<r>``; after it, its segmenter labels the training frames
     (opa.training.self_train) and round r+1 fine-tunes its weights on those
     labels. ``out/segmenter.pt`` is the last round's; ``out/eval.json`` holds
-    AP before training, after the last round, and per round under ``rounds``.
+    AP before training, after the last round, and per round under ``rounds``,
+    and the share of the val split's motion masks found by score
+    (``motion_recall``: no ground truth needed).
     Every round resumes where it stopped; finished rounds are not rerun.
     """
     from opa.training.self_train import write_self_labels
@@ -360,10 +376,13 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
                                      cfg.self_train, r, log, limit=limit, videos=_train_videos(root, cfg.train_videos))
     atomic_write_bytes(out / "segmenter.pt", init.read_bytes())
     first = read_json(out / "round1" / "eval_before.json") if (out / "round1" / "eval_before.json").is_file() else None
-    if "after" in rounds[-1]:
-        atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, "before": first,
-                                              "after": rounds[-1]["after"], "rounds": rounds})
-        for e in rounds:
+    last_recall = {"motion_recall": rounds[-1]["motion_recall"]} if "motion_recall" in rounds[-1] else {}
+    if "after" in rounds[-1] or last_recall:
+        scores = {"before": first, "after": rounds[-1]["after"]} if "after" in rounds[-1] else {}
+        atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, **scores,
+                                              **last_recall, "rounds": rounds})
+    for e in rounds:
+        if "after" in e:
             log(format_ap(e["after"], f"after round {e['round']} ({cfg.eval_split})"))
     return {**report, "rounds": rounds, "mask_AP50": rounds[-1].get("mask_AP50"), "before": first,
-            "after": rounds[-1].get("after")}
+            "after": rounds[-1].get("after"), **last_recall}

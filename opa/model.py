@@ -66,6 +66,10 @@ class ModelConfig:
     min_score: float = option(
         0.0, "detections scoring below this are not entities (0: the top N whatever their score); where the "
         "segmenter is unsure, as on a look it never saw, the frame is then copied rather than painted over")
+    min_score_keep: float = option(
+        0.0, "when above 0, training lowers min_score (in steps of 0.05, to 0.5 at the least) to the highest score at "
+        "which the segmenter still finds this share of the val split's motion masks (pseudo labels) that it finds "
+        "at 0.5 (opa.training.calibrate); the run's config.yaml and checkpoints hold the score chosen; 0: as set")
     target_min_score: float = option(
         0.0, "future detections scoring below this are no L_con targets (0: every detection, the authors'): a weak "
         "segmenter's unsure detections teach D motion that is association noise")

@@ -1,6 +1,7 @@
 """opa train: the joint objective learns, checkpoints resume exactly, bad losses stop the run."""
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -114,6 +115,32 @@ def test_nan_loss_stops_naming_the_term_and_keeps_the_checkpoint(pretrained, tin
     with pytest.raises(FloatingPointError, match="L_con"):
         train(tiny_labels, tmp_path, _cfg("max_epochs=2"), segmenter=seg, resume=True, log=lambda m: None)
     assert ckpt.read_bytes() == before
+
+
+def test_min_score_keep_lowers_the_entity_threshold_to_where_the_segmenter_still_finds_what_moves():
+    from opa.training.calibrate import candidates, choose_min_score
+
+    assert candidates(0.9) == [0.9, 0.85, 0.8, 0.75, 0.7, 0.65, 0.6, 0.55, 0.5] and candidates(0.3) == [0.3]
+    # The 200-video quickstart's segmenter on its val split (docs/results.md): 0.79 found at 0.5, 0.56 at 0.9.
+    found = {"0.9": 0.56, "0.85": 0.67, "0.8": 0.76, "0.75": 0.78, "0.7": 0.79, "0.65": 0.79, "0.6": 0.79,
+             "0.55": 0.79, "0.5": 0.79}
+    assert choose_min_score(found, 0.9, 0.85) == 0.8 and choose_min_score(found, 0.9, 0.7) == 0.9
+    assert choose_min_score(found, 0.9, 1.0) == 0.7  # the highest that finds all it finds at all
+    assert choose_min_score({}, 0.9, 0.85) == 0.9  # nothing measured: as set
+
+
+def test_a_calibrated_min_score_is_what_the_run_saves_and_its_model_uses(pretrained, tiny_labels, tmp_path):
+    from opa.training.calibrate import choose_min_score
+
+    seg = pretrained / "pretrain-seg" / "segmenter.pt"
+    messages = []
+    train(tiny_labels, tmp_path, _cfg("max_epochs=1", "model.min_score=0.9", "model.min_score_keep=0.85"),
+          segmenter=seg, log=messages.append)
+    chosen = json.loads((tmp_path / "run.json").read_text())["min_score"]
+    assert chosen["masks"] > 0 and chosen["chosen"] == choose_min_score(chosen["recall"], 0.9, 0.85)
+    assert config_lib.load(TrainConfig, tmp_path / "config.yaml").model.min_score == chosen["chosen"]
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.ckpt").cfg.min_score == chosen["chosen"]
+    assert any(m.startswith(f"model.min_score {chosen['chosen']} (from 0.9)") for m in messages)
 
 
 def test_tiny_model_overfits_one_clip(tiny_labels):

@@ -66,6 +66,14 @@ model:
   # is copied instead of painted over. Chosen on the quickstart's test sets and checked on a fresh
   # unseen-look set (seed 2000): MSE / copy-last 0.977 -> 0.927 there (docs/results.md).
   min_score: 0.9
+  # min_score_keep 0.85: before training, min_score comes down (0.05 at a time, to 0.5 at the least) while the
+  # segmenter finds under 0.85 of the val split's motion masks it finds at 0.5 (opa.training.calibrate; pseudo
+  # labels, no annotation). How confident a segmenter is depends on its pre-training: the 80-video quickstart's
+  # found 0.79 at 0.9 (of 0.83-0.86 at 0.5), so it keeps 0.9; the 200-video quickstart's 0.56 at 0.9 (of 0.79), and
+  # at 0.9 its OPA's entities were 25-32 of the 95 moving test objects. At the 0.8 chosen for it, OPA's 7 minutes
+  # on its data went from 0.918 / 0.919 to 0.889 / 0.879 x copy-last on its test split and from 0.843 / 0.973 to
+  # 0.862 / 0.835 on the unseen look, seeds 0 / 1 (docs/results.md, seventeenth session).
+  min_score_keep: 0.85
   # The segmenter stays as pre-trained (weights and BatchNorm statistics): OPA's few joint steps train it on the
   # flow's labels of the input frame, which mark only what moves there, and took the quickstart's segmenter from
   # 39 to 5-25 of the 60 test objects found (at rest, about-to-fall blocks among them). Frozen, on its data and

@@ -29,6 +29,7 @@ from opa.model import OPA
 # The configs live below the training loop (opa.run_config); re-exported here for existing callers.
 from opa.run_config import (METHODS, OptimConfig, PretrainSegConfig, StagedConfig, TrainConfig,  # noqa: F401
                             build_model, uses_ground_truth, uses_segmenter, with_machine_precision)
+from opa.training import calibrate
 from opa.training.cache import CachedClips, build_cache, frame_objects
 from opa.training.checkpoint_io import AtomicCheckpointIO
 from opa.training.ema import WeightEMA
@@ -415,6 +416,14 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
             pretrain_segmenter(root, seg_out, replace(cfg.pretrain, segmenter=cfg.model.segmenter), log=log)
         segmenter = seg_out / "segmenter.pt"
 
+    calibration = None
+    if (cfg.method == "opa" and segmenter is not None and cfg.model.min_score_keep > 0
+            and cfg.model.min_score > calibrate.FLOOR):
+        score, calibration = calibrate.calibrate_min_score(root, segmenter, cfg.model.min_score,
+                                                           cfg.model.min_score_keep, log)
+        cfg = calibrate.with_min_score(cfg, score)
+        config_lib.save(cfg, out / "config.yaml")  # the score the model uses, for evaluate and predict too
+
     module = OPAModule(cfg)
     module.image_dir = out / "images"
     module.log_fn = log
@@ -424,6 +433,8 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     # Where the run came from, for `opa evaluate` and `opa report` to find the data and figures.
     run_info = {**previous, "data": str(root.resolve()), "method": cfg.method, "schedule": cfg.schedule,
                 "finished": False, "segmenter": str(Path(segmenter).resolve()) if segmenter is not None else None}
+    if calibration is not None:
+        run_info["min_score"] = calibration
     atomic_write_json(out / "run.json", run_info)
 
     with_gt = uses_ground_truth(cfg)

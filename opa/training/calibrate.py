@@ -13,11 +13,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from opa.checkpoint import load_segmenter
 from opa.evaluation.segmentation import motion_recall
 from opa.io import read_json
+from opa.training.pretrain_seg import detect_fn
 
 STEP = 0.05  # min_score is lowered in steps of this
 FLOOR = 0.5  # and never below this
@@ -56,13 +55,10 @@ def calibrate_min_score(root: str | Path, segmenter: str | Path, start: float, k
         log(f"{labels}: no motion masks in the val split, so model.min_score stays {start}")
         return start, None
     seg = load_segmenter(segmenter)
-
-    def detect(images: torch.Tensor):
-        with torch.no_grad():
-            return seg.detect(images)  # its operating thresholds: the detections OPA's entities come from
-
     scores = tuple(candidates(start))
-    report = motion_recall(detect, root, coco, seg.cfg.image_size, scores=scores, progress=False)
+    # Its operating thresholds (thresholds=None): the detections OPA's entities come from.
+    report = motion_recall(detect_fn(seg, thresholds=None), root, coco, seg.cfg.image_size, scores=scores,
+                           progress=False)
     chosen = choose_min_score(report["recall"], start, keep)
     found = ", ".join(f"{r:.2f} at {s}" for s, r in report["recall"].items() if r is not None)
     log(f"model.min_score {chosen} (from {start}): the segmenter finds {found} of the val split's "

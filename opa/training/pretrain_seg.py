@@ -162,18 +162,21 @@ def _viz_images(gt: dict[str, Any], n: int, seed: int) -> list[dict[str, Any]]:
     return [gt["images"][i] for i in idx]
 
 
-def detect_fn(segmenter: Segmenter, precision: str = "32-true"):
+def detect_fn(segmenter: Segmenter, precision: str = "32-true",
+              thresholds: tuple[float, ...] | None = (0.05, 0.0)):
     """detect() for COCO AP: scores down to 0.05 as COCO evaluations customarily keep.
 
     OPA itself uses the authors' fallback (0.7 first), which would leave AP only
-    the confident detections and understate it. With a ``bf16`` precision the
+    the confident detections and understate it; ``thresholds=None`` keeps that
+    fallback (the detections OPA's entities come from). With a ``bf16`` precision the
     detector runs under bfloat16 autocast, as it trained (2.5 x faster on a
     CPU with bf16 units: bench/segmenter.py --data).
     """
     def detect(images: torch.Tensor):
         segmenter.eval()
         operating = segmenter.cfg
-        segmenter.cfg = replace(operating, score_thresholds=(0.05, 0.0))
+        if thresholds is not None:
+            segmenter.cfg = replace(operating, score_thresholds=thresholds)
         device = next(segmenter.parameters()).device
         try:
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision.startswith("bf16")):
@@ -272,7 +275,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
         # No annotation needed: how many of what the flow saw move in the val videos the segmenter finds, by score.
         labels = read_json(val_path)
         report["motion_recall"] = motion_recall(
-            detect_fn(seg, cfg.precision), root,
+            detect_fn(seg, cfg.precision, thresholds=None), root,  # as OPA detects, so as model.min_score_keep reads
             gt_subset(labels, evenly_spaced([im for im in labels["images"] if val.anns.get(im["id"])],
                                             cfg.eval_frames or None)), size)
     if gt is not None or "motion_recall" in report:

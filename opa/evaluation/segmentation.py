@@ -145,10 +145,10 @@ def motion_recall(detect: Detector, root: str | Path, labels: dict[str, Any], si
             mine = [r for r in results if r["image_id"] == im["id"]]
             if not mine:
                 continue
-            iou = mask_utils.iou([r["segmentation"] for r in mine], masks, [0] * len(masks))  # (detections, masks)
+            hit = mask_utils.iou([r["segmentation"] for r in mine], masks, [0] * len(masks)) >= 0.5  # (dets, masks)
             score = np.array([r["score"] for r in mine])
             for k, t in enumerate(scores):
-                found[k] += int((iou[score >= t] >= 0.5).any(axis=0).sum()) if (score >= t).any() else 0
+                found[k] += int(hit[score >= t].any(axis=0).sum())
     return {"frames": len(images), "masks": total,
             "recall": {f"{t:g}": (float(found[k] / total) if total else None) for k, t in enumerate(scores)}}
 

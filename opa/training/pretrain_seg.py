@@ -271,13 +271,13 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
                       out / "segmenter.pt")
     if gt is not None:
         report["after"] = evaluate_detector(detect_fn(seg, cfg.precision), root, gt, size)
-    if val is not None and val.anns and any(val.anns.values()):
+    if val is not None and any(val.anns.values()):
         # No annotation needed: how many of what the flow saw move in the val videos the segmenter finds, by score.
-        labels = read_json(val_path)
+        # The val dataset holds the file's frames and masks already.
+        scored = evenly_spaced([im for im in val.images if val.anns[im["id"]]], cfg.eval_frames or None)
+        motion = {"images": scored, "annotations": [a for im in scored for a in val.anns[im["id"]]]}
         report["motion_recall"] = motion_recall(
-            detect_fn(seg, cfg.precision, thresholds=None), root,  # as OPA detects, so as model.min_score_keep reads
-            gt_subset(labels, evenly_spaced([im for im in labels["images"] if val.anns.get(im["id"])],
-                                            cfg.eval_frames or None)), size)
+            detect_fn(seg, cfg.precision, thresholds=None), root, motion, size)  # as OPA detects: as min_score_keep
     if gt is not None or "motion_recall" in report:
         atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, **report})
     if gt is not None:

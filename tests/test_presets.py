@@ -62,9 +62,12 @@ def test_the_two_context_frame_preset_is_the_cpu_config_with_two_frames_and_the_
               "model.dynamics.inertia"}
     # and the relational D with its dynamics stage: with two frames the best on the own look on both kinds of CPU
     relational = {"model.dynamics.interaction", "model.dynamics.reduce", "model.dynamics.width",
-                  "model.dynamics.inputs", "model.dynamics.features", "model.loss.pred_trains_dynamics",
+                  "model.loss.pred_trains_dynamics",
                   "model.loss.box_loss", "model.loss.con_box", "staged.dynamics_share"}
     assert _differ(two, cpu) == frames | relational
+    # D is look-blind in both (masks read, features carried)
+    assert two["model"]["dynamics"]["inputs"] == cpu["model"]["dynamics"]["inputs"] == "mask"
+    assert two["model"]["dynamics"]["features"] == cpu["model"]["dynamics"]["features"] == "carry"
     # the learning-rate anneal is cpu.yaml's: it covers stage 1, after the dynamics stage's half
     assert two["optim"]["anneal"] == cpu["optim"]["anneal"] > 0
     # the input frame (and so the predicted frames 6, 8, 10) stays the one-frame preset's

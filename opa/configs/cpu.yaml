@@ -43,12 +43,12 @@ model:
   # mean 0.862 / 0.825, attention 0.799 / 0.809 (better on the look it trained on, not on the one it never saw).
   # inputs mask, features carry: D reads each entity's mask, never its RoIAlign features (so a look training never
   # saw changes nothing D sees but the masks) and keeps the input's features (no 256-channel decoder: 1.5 x the
-  # steps). On runs/qs30's data and segmenter, 7 min, seeds 0 / 1 (docs/results.md, eighteenth session), MSE /
-  # copy-last own test / unseen look: features+mask 0.859 / 0.905 and 0.867 / 0.908 (531 / 472 steps; step 1 on
-  # the unseen look 1.000 / 0.982, D moving resting blocks there: 1.38 / 1.31 x holding still's centre error);
-  # mask 0.873 / 0.837 and 0.900 / 0.872 (794 / 704 steps; step 1 unseen 0.870 / 0.894, centre 0.94 / 0.92). Better
-  # on the look training never saw with both seeds, which is what counts, worse on its own by 0.024, SSIM 0.003-0.005
-  # lower there.
+  # steps). On runs/qs30's data and segmenter, 7 min, seeds 0 / 1 / 2 (docs/results.md, eighteenth session), MSE /
+  # copy-last own test / unseen look: features+mask 0.859 / 0.905, 0.867 / 0.908, 0.894 / 0.883 (531 / 472 / 505
+  # steps; step 1 on the unseen look 1.000 / 0.982 / 0.945, D moving resting blocks there: 1.12-1.38 x holding
+  # still's centre error); mask 0.873 / 0.837, 0.900 / 0.872, 0.884 / 0.865 (794 / 704 / 649 steps; step 1 unseen
+  # 0.870 / 0.894 / 0.861, centre 0.91-0.94). Better on the look training never saw with every seed, which is what
+  # counts, worse on its own by 0.013 (means 0.886 / 0.858 against 0.873 / 0.899), SSIM 0.003-0.005 lower there.
   dynamics: {latent: 64, hidden: 64, layers: 4, inputs: mask, features: carry}
   # Each object and its mask are drawn straight from the last real frame by one warp from its box to the
   # predicted one (appearance warp; F's correction on top), the masks sharpened on the frame's edges (guided)

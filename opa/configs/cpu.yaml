@@ -19,7 +19,9 @@ precision: auto
 # With the CPU segmenter heads (quickstart AP50 0.520), share 1.0 and ema 0.98 below, that relational D reading masks
 # and carrying the features (model.dynamics.features=carry) gives OPA 0.808 / 0.862 x copy-last own test / unseen
 # look over two seeds against this default's 0.878 / 0.814 (docs/results.md, eighth session): better on the look it
-# trained on, worse on the one it never saw, which is what counts; so unchanged.
+# trained on, worse on the one it never saw, which is what counts; so unchanged. Again on this code (look-blind D here
+# too), three seeds: 0.805 / 0.846 against 0.869 / 0.815, its boxes better at every step on both looks and its SSIM at
+# copy-last's (docs/results.md, nineteenth session): that D is configs/cpu-motion.yaml, the preset for boxes.
 # model.dynamics.inertia (D changes each entity's last motion, not its position) is off: with two context frames
 # and that relational D's dynamics stage it gave 0.812 / 0.866 against 0.832 / 0.901, but this default D, which has
 # no dynamics stage, carries the detections' jitter on (0.993 / 0.840 against 0.841 / 0.822; docs/results.md, tenth

@@ -61,10 +61,12 @@ def test_the_two_context_frame_preset_is_the_cpu_config_with_two_frames_and_the_
     frames = {"clips.context", "val_clips.context", "val_clips.start", "model.movers", "model.dynamics.velocity",
               "model.dynamics.inertia"}
     # and the relational D with its dynamics stage: with two frames the best on the own look on both kinds of CPU
-    relational = {"model.dynamics.interaction", "model.dynamics.reduce", "model.dynamics.width",
-                  "model.loss.pred_trains_dynamics",
+    relational = {"model.dynamics.reduce", "model.dynamics.width", "model.loss.pred_trains_dynamics",
                   "model.loss.box_loss", "model.loss.con_box", "staged.dynamics_share"}
     assert _differ(two, cpu) == frames | relational
+    # both Ds attend over the entities (the one-frame preset without a dynamics stage)
+    assert two["model"]["dynamics"]["interaction"] == cpu["model"]["dynamics"]["interaction"] == "attention"
+    assert cpu["staged"]["dynamics_share"] == 0
     # D is look-blind in both (masks read, features carried)
     assert two["model"]["dynamics"]["inputs"] == cpu["model"]["dynamics"]["inputs"] == "mask"
     assert two["model"]["dynamics"]["features"] == cpu["model"]["dynamics"]["features"] == "carry"
@@ -75,22 +77,6 @@ def test_the_two_context_frame_preset_is_the_cpu_config_with_two_frames_and_the_
     assert v["start"] + (v["context"] - 1) * v["stride"] == cpu["val_clips"]["start"] == 4
 
 
-def test_the_motion_preset_is_the_cpu_config_with_the_relational_d_and_its_dynamics_stage():
-    motion = config_lib.to_dict(config_lib.load(TrainConfig, "cpu-motion.yaml"))
-    cpu = config_lib.to_dict(config_lib.load(TrainConfig, "cpu.yaml"))
-    two = config_lib.to_dict(config_lib.load(TrainConfig, "cpu-context2.yaml"))
-    relational = {"model.dynamics.interaction", "model.dynamics.reduce", "model.dynamics.width",
-                  "model.dynamics.velocity", "model.loss.pred_trains_dynamics", "model.loss.box_loss",
-                  "model.loss.con_box", "staged.dynamics_share"}
-    assert _differ(motion, cpu) == relational
-    # one input frame, as the default and the paper's protocol
-    assert motion["clips"] == cpu["clips"] and motion["val_clips"] == cpu["val_clips"]
-    # the same D as the two-frame preset's, which adds what two frames give (movers, inertia)
-    assert _differ(motion, two) == {"clips.context", "val_clips.context", "val_clips.start", "model.movers",
-                                    "model.dynamics.inertia"}
-    assert motion["model"]["dynamics"]["inputs"] == "mask" and motion["model"]["dynamics"]["features"] == "carry"
-
-
 def test_the_cpu_cache_window_leaves_the_quickstarts_videos_whole():
     """staged.cache.window spreads the cache over long recordings only: every frame the CPU presets' clips read
     of one of the quickstart's videos stays cached."""
@@ -99,7 +85,7 @@ def test_the_cpu_cache_window_leaves_the_quickstarts_videos_whole():
     from opa.training.train import cache_every, cached_clips
 
     frames = QuickstartConfig().simulate.frames
-    for preset in ("cpu.yaml", "cpu-context2.yaml", "cpu-motion.yaml"):
+    for preset in ("cpu.yaml", "cpu-context2.yaml"):
         cfg = config_lib.load(TrainConfig, preset)
         assert cfg.staged.cache.window > 0
         video = VideoRecord(name="v", split="train", num_frames=frames, height=224, width=224, has_gt=False)

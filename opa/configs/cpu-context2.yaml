@@ -18,8 +18,8 @@ val_clips: {context: 2, start: 2}
 staged: {dynamics_share: 0.5}
 model:
   movers: true
-  # look-blind (inputs mask, features carry) as cpu.yaml's D
-  dynamics: {velocity: true, inertia: true, interaction: attention, reduce: 32, width: 32}
+  # look-blind (inputs mask, features carry) and attending over the entities (interaction attention) as cpu.yaml's D
+  dynamics: {velocity: true, inertia: true, reduce: 32, width: 32}
   loss: {pred_trains_dynamics: false, box_loss: l1, con_box: 3.0}
 # cpu.yaml's learning-rate anneal (0.5: the rates fall linearly to zero over the second half of the training time,
 # here all of stage 1, as the dynamics stage takes the first half) kept. On runs/qs27's data and segmenter, 7

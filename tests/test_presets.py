@@ -60,7 +60,7 @@ def test_the_two_context_frame_preset_is_the_cpu_config_with_two_frames_and_the_
     cpu = config_lib.to_dict(config_lib.load(TrainConfig, "cpu.yaml"))
     frames = {"clips.context", "val_clips.context", "val_clips.start", "model.movers", "model.dynamics.velocity",
               "model.dynamics.inertia"}
-    # and the relational D with its dynamics stage: with two frames the best on the own look on both kinds of CPU
+    # and the relational D's dynamics stage (the attention is cpu.yaml's): with two frames the best on the own look on both kinds of CPU
     relational = {"model.dynamics.reduce", "model.dynamics.width", "model.loss.pred_trains_dynamics",
                   "model.loss.box_loss", "model.loss.con_box", "staged.dynamics_share"}
     assert _differ(two, cpu) == frames | relational

@@ -18,7 +18,7 @@ precision: auto
 # the features, its motion did not carry over to the unseen look, 2.1 x holding still's centre error).
 # With the CPU segmenter heads (quickstart AP50 0.520), share 1.0 and ema 0.98 below, that relational D reading masks
 # and carrying the features (model.dynamics.features=carry) gives OPA 0.808 / 0.862 x copy-last own test / unseen
-# look over two seeds against this default's 0.878 / 0.814 (docs/results.md, eighth session): better on the look it
+# look over two seeds against the then default's (independent entities) 0.878 / 0.814 (docs/results.md, eighth session): better on the look it
 # trained on, worse on the one it never saw, which is what counts; so unchanged. Again on this code, three seeds:
 # 0.805 / 0.846 against interaction none's 0.869 / 0.815 (docs/results.md, nineteenth session); the attention alone,
 # without the dynamics stage, is better on both (below).

@@ -75,7 +75,10 @@ def main() -> None:
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision.startswith("bf16"))
 
     def seconds_per_step(loss, params, steps: int) -> float:
-        """Adam steps on ``loss()`` over ``params``, one warm-up first; mean seconds a step."""
+        """Adam steps on ``loss()`` over ``params``, one warm-up first; mean seconds a step (NaN for none: a
+        stage not timed is left out of the table)."""
+        if steps < 1:
+            return float("nan")
         opt_ = torch.optim.Adam(params, lr=1e-4)
 
         def step():
@@ -133,8 +136,9 @@ def main() -> None:
     print(f"stage 1 and dynamics stage: {found:.1f} of the {cfg.model.entities} entity slots of a clip hold an "
           f"object (--valid)")
     print(f"{'':<14}{'batch':>6}{'s/step':>9}{'steps/s':>9}{'clips/s':>9}")
-    print(f"{'dynamics':<14}{batch0:>6}{dynamics:>9.3f}{1 / dynamics:>9.2f}{batch0 / dynamics:>9.1f}")
-    print(f"{'stage 1':<14}{batch1:>6}{stage1:>9.3f}{1 / stage1:>9.2f}{batch1 / stage1:>9.1f}")
+    for name, b, sec in (("dynamics", batch0, dynamics), ("stage 1", batch1, stage1)):
+        if sec == sec:
+            print(f"{name:<14}{b:>6}{sec:>9.3f}{1 / sec:>9.2f}{b / sec:>9.1f}")
     print(f"{'joint':<14}{batch:>6}{joint:>9.3f}{1 / joint:>9.2f}{batch / joint:>9.1f}")
     print(f"stage 1 takes {joint / stage1:.1f} x the joint step's steps/s ({joint * batch1 / (stage1 * batch):.1f} x its clips/s)")
     print("joint step:")

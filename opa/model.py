@@ -48,6 +48,13 @@ class LossConfig:
         "l1 = |x_dyn - x_seg|, whose best guess is the median: a block that falls in fewer than half of the cases "
         "like it is held, one that falls in more is moved the whole way, and wrongly associated targets pull less")
     con_patch: float = option(1e-2, "weight of the masked-feature term of L_con (RoIAlign features are large)")
+    ssim: float = option(
+        0.0, "weight of a structural term w (1 - SSIM(I_hat, I)) added to L_pred (beyond the paper; SSIM as "
+        "evaluation scores it: Gaussian window 11, sigma 1.5). Squared error alone is least where G blurs an "
+        "object whose place is unsure, so it learns to paint a smear; SSIM compares local structure and "
+        "contrast, so a smear costs it what a sharp object in the wrong place costs (Zhao et al. 2017). Off: at "
+        "0.02, 0.1 and 0.5 on one quickstart's data, OPA's SSIM moved by -0.0007 to +0.0004 on either look, 0.5 lost "
+        "MSE, and each stage-1 step took a quarter longer (docs/results.md, twenty-first session)")
     pred_trains_dynamics: bool = option(
         True, "L_pred's gradient reaches D through G (the paper: everything trains jointly); false: D learns where "
         "objects go and what they look like from L_con alone, and L_pred trains G. Measured on the oracle "
@@ -847,7 +854,7 @@ class OPA(nn.Module):
         """
         lc = self.cfg.loss
         parts: dict[str, list[torch.Tensor]] = {"L_pred": [], "L_con": [], "L_fg": [], "L_con_box": [],
-                                                "L_con_patch": []}
+                                                "L_con_patch": [], "L_ssim": []}
 
         def on_step(k: int, pred: Entities, out: dict[str, Any]) -> None:
             real = frames[:, k]
@@ -859,7 +866,11 @@ class OPA(nn.Module):
             u = ((pasted.view(*tgt["masks"].shape[:2], 1, *real.shape[-2:]) * m).sum(1) > 0.5).float()
             fg = ((u * (out["I_hat"] - real)) ** 2).sum() / (u.sum() * real.shape[1]).clamp(min=1.0)
             parts["L_fg"].append(fg)
-            parts["L_pred"].append(F.mse_loss(out["I_hat"], real) + F.mse_loss(out["I_un"], real) + lc.alpha * fg)
+            pred_loss = F.mse_loss(out["I_hat"], real) + F.mse_loss(out["I_un"], real) + lc.alpha * fg
+            if lc.ssim > 0:
+                parts["L_ssim"].append(1.0 - _ssim(out["I_hat"], real))
+                pred_loss = pred_loss + lc.ssim * parts["L_ssim"][-1]
+            parts["L_pred"].append(pred_loss)
             box, patch = _consistency(pred, tgt, lc.box_loss, self._carried)
             parts["L_con_box"].append(box)
             parts["L_con_patch"].append(patch)
@@ -868,9 +879,20 @@ class OPA(nn.Module):
 
         outs = self._roll(frames[:, 0], state, frames.shape[1] - 1, on_step, cams=cams)
         zero = frames.new_zeros(())
-        terms = {k: torch.stack(v).mean() if v else zero for k, v in parts.items()}
+        terms = {k: torch.stack(v).mean() for k, v in parts.items() if v}
+        for k in ("L_pred", "L_con", "L_fg", "L_con_box", "L_con_patch"):
+            terms.setdefault(k, zero)
         terms["L"] = terms["L_pred"] + lc.c1 * terms["L_con"]
         return terms, outs
+
+
+def _ssim(pred: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of two (B, 3, H, W) images in [0, 1], in float32 whatever the autocast (its variances are
+    differences of small squares), as opa.evaluation scores it (torchmetrics' defaults)."""
+    from torchmetrics.functional.image import structural_similarity_index_measure
+
+    with torch.autocast(pred.device.type, enabled=False):
+        return structural_similarity_index_measure(pred.float(), real.float(), data_range=1.0)
 
 
 def _consistency(pred: Entities, tgt: dict[str, torch.Tensor], box_loss: str = "l2", carried: bool = False

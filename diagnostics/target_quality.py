@@ -6,12 +6,14 @@ matched to a true object at the input frame (box IoU >= 0.5), each step's target
 that object's true centre. Printed per step, for the objects that move and those that stay: how many
 targets are missing, within 2 px, beyond 5 px, the median error, and the objects' true motion (px).
 
-    python diagnostics/target_quality.py --checkpoint runs/exp/opa/checkpoints/last.ckpt --data runs/qs19/data
+    python diagnostics/target_quality.py --checkpoint runs/exp/opa/checkpoints/last.ckpt --data runs/qs19/data \\
+        [--targets predicted|tracked|extrapolated]
 """
 from __future__ import annotations
 
 import argparse
 import statistics
+from dataclasses import replace
 
 import torch
 from torch.utils.data import DataLoader
@@ -27,8 +29,12 @@ def main() -> None:
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--data", required=True)
     ap.add_argument("--split", default="test")
+    ap.add_argument("--targets", choices=("predicted", "tracked", "extrapolated"), default=None,
+                    help="model.targets for this run (default: the checkpoint's): the rules compared on one model")
     args = ap.parse_args()
     model = load_checkpoint(args.checkpoint)
+    if args.targets:
+        model.cfg = replace(model.cfg, targets=args.targets)
     if model.oracle:
         raise SystemExit(f"{args.checkpoint}: an oracle's targets are the ground truth itself")
     clips = ClipConfig()

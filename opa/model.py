@@ -82,11 +82,13 @@ class ModelConfig:
         "segmenter's unsure detections teach D motion that is association noise")
     association: Literal["nearest", "hungarian"] = option(
         "nearest", "nearest: each entity takes the nearest detection (the authors'); hungarian: one-to-one")
-    targets: Literal["predicted", "tracked"] = option(
+    targets: Literal["predicted", "tracked", "extrapolated"] = option(
         "predicted", "what a future frame's detections are associated with to give L_con's targets: predicted = "
         "D's predicted box (the authors'), so a D that moves a box next to another object is taught that object's "
         "motion; tracked = the entity's target at the step before (its box in the input frame at the first), so "
-        "the targets follow the objects whatever D predicts")
+        "the targets follow the objects whatever D predicts; extrapolated = tracked, moved on by the target's "
+        "motion over the step before that (constant velocity, from the second step): a falling block is looked for "
+        "where it is heading, not beside the block it fell from")
     gate: float | None = option(0.25, "hungarian: leave pairs farther apart than this (image fraction) unmatched")
     freeze_segmenter: bool = option(
         False, "keep the segmenter fixed in joint training, its weights and BatchNorm statistics (off: it trains, "
@@ -737,16 +739,21 @@ class OPA(nn.Module):
                  ) -> Callable[[int, Entities], dict[str, torch.Tensor]]:
         """``found_at`` (detections associated with the entities it is given) as model.targets says: with D's
         predicted entities, or (tracked) with the entities where their targets were a step before, starting
-        from ``start``, the input frame's; an entity whose object was not found keeps its last box. Steps
-        must come in order 1, 2, ..."""
+        from ``start``, the input frame's, or (extrapolated) there moved on by their last step's motion; an
+        entity whose object was not found keeps its last box. Steps must come in order 1, 2, ..."""
         if self.cfg.targets == "predicted":
             return found_at
         last = start.boxes.detach().float()
+        before = last  # the boxes a step before ``last``: their difference is the velocity extrapolated
 
         def targets_at(k: int, pred: Entities) -> dict[str, torch.Tensor]:
-            nonlocal last
-            tgt = found_at(k, replace(pred, boxes=last))
-            last = torch.where(tgt["matched"][..., None], tgt["boxes"], last)
+            nonlocal last, before
+            ref = last
+            if self.cfg.targets == "extrapolated":
+                ref = torch.cat([2 * last[..., :2] - before[..., :2], last[..., 2:]], -1)
+            tgt = found_at(k, replace(pred, boxes=ref))
+            # An object not found keeps its last box and, from there, no velocity: a lost target is not sent on.
+            before, last = last, torch.where(tgt["matched"][..., None], tgt["boxes"].float(), last)
             return tgt
         return targets_at
 

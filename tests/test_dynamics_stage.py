@@ -231,6 +231,32 @@ def test_tracked_targets_follow_the_objects_whatever_d_predicts(targets, monkeyp
         assert float(terms["L_con_box"]) < 0.1
 
 
+@pytest.mark.parametrize("targets", ["tracked", "extrapolated"])
+def test_extrapolated_targets_keep_a_falling_block_that_passes_a_resting_one(targets):
+    """A block falls 0.1 of the image a step past one at rest beside its path. By the third step the resting
+    block is nearer to where the falling one was a step before than the falling one is: tracked, its target
+    jumps to the resting block (teaching D that the fall stops there); extrapolated, it is looked for where it
+    is heading and kept."""
+    model = OPA(_cfg(f"model.targets={targets}").model, load_init=False)
+    s = model.image_size
+    falling = torch.tensor([[0.5, 0.2], [0.5, 0.3], [0.5, 0.4], [0.5, 0.5]])
+    resting = torch.tensor([0.58, 0.45]).expand(4, 2)
+    centres = torch.stack([falling, resting], 1) * s  # (T, 2 objects, 2)
+    xyxy = torch.cat([centres - 0.04 * s, centres + 0.04 * s], -1)
+    t = 4
+    c = model.cfg.dynamics.feature_channels
+    objects = FrameObjects(boxes=xyxy[None].clone(), scores=torch.tensor([0.95, 0.94]).expand(1, t, 2).clone(),
+                           masks=torch.ones(1, t, 2, 14, 14), feats=torch.zeros(1, t, 2, c, 14, 14),
+                           count=torch.full((1, t), 2))
+    with torch.no_grad():
+        _, outs = model.cached_losses(torch.zeros(1, t, 3, s, s), objects)
+    e = int(torch.linalg.vector_norm(outs[0]["boxes_in"][0, :, :2].float() - falling[0], dim=-1).argmin())
+    found = [out["target"]["boxes"][0, e, :2] for out in outs]
+    assert torch.allclose(found[1], falling[2], atol=1e-4)  # both keep it while it is the nearer
+    expected = falling[3] if targets == "extrapolated" else resting[0]
+    assert torch.allclose(found[2], expected, atol=1e-4)
+
+
 def test_an_l1_box_term_holds_a_block_that_falls_in_fewer_than_half_of_the_cases():
     from opa.model import Entities, _consistency
 

@@ -104,7 +104,12 @@ model:
   # quickstart's data and segmenter, 7 min, two seeds (docs/results.md, 2026-12-18): OPA's MSE / copy-last
   # 0.971 -> 0.921 own test and 0.909 -> 0.868 unseen look, step 1 1.130 / 1.033 -> 0.867 / 0.910 and
   # 1.108 / 1.039 -> 0.943 / 0.856: below copy-last at every step on both sets with both seeds.
-  targets: tracked
+  # extrapolated: each tracked target is sought where the target before was heading (its last step's motion
+  # carried on), so a block that has fallen a block's height is not swapped for the block it fell past: on
+  # runs/qs33's data and segmenter, 7 min, seeds 0 / 1 / 2 (docs/results.md, twenty-first session): MSE /
+  # copy-last 0.788 / 0.796 / 0.820 -> 0.772 / 0.768 / 0.840 own test, 0.875 / 0.851 / 0.904 -> 0.814 / 0.834 /
+  # 0.875 unseen look (better with every seed there); falling objects' targets beyond 5 px at step 3 11 -> 7 of 24.
+  targets: extrapolated
   # con_box 100 (8 x the authors' 12.5 in our units, configs/paper.yaml): at 1.0 D learned no motion at all
   # (zeroing its box output changed nothing); at 100, 15 min on hard200 take MSE / copy-last 0.952 -> 0.904
   # on hard200's test split and 0.931 -> 0.854 on the unseen look (docs/results.md).

@@ -16,6 +16,7 @@ nofactor-gt) and an Adam update of all its weights, ``--steps`` of them timed.
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from collections import defaultdict
 
@@ -137,7 +138,7 @@ def main() -> None:
           f"object (--valid)")
     print(f"{'':<14}{'batch':>6}{'s/step':>9}{'steps/s':>9}{'clips/s':>9}")
     for name, b, sec in (("dynamics", batch0, dynamics), ("stage 1", batch1, stage1)):
-        if sec == sec:
+        if not math.isnan(sec):
             print(f"{name:<14}{b:>6}{sec:>9.3f}{1 / sec:>9.2f}{b / sec:>9.1f}")
     print(f"{'joint':<14}{batch:>6}{joint:>9.3f}{1 / joint:>9.2f}{batch / joint:>9.1f}")
     print(f"stage 1 takes {joint / stage1:.1f} x the joint step's steps/s ({joint * batch1 / (stage1 * batch):.1f} x its clips/s)")

@@ -861,7 +861,9 @@ class OPA(nn.Module):
         """
         lc = self.cfg.loss
         parts: dict[str, list[torch.Tensor]] = {"L_pred": [], "L_con": [], "L_fg": [], "L_con_box": [],
-                                                "L_con_patch": [], "L_ssim": []}
+                                                "L_con_patch": []}
+        if lc.ssim > 0:
+            parts["L_ssim"] = []
 
         def on_step(k: int, pred: Entities, out: dict[str, Any]) -> None:
             real = frames[:, k]
@@ -886,9 +888,7 @@ class OPA(nn.Module):
 
         outs = self._roll(frames[:, 0], state, frames.shape[1] - 1, on_step, cams=cams)
         zero = frames.new_zeros(())
-        terms = {k: torch.stack(v).mean() for k, v in parts.items() if v}
-        for k in ("L_pred", "L_con", "L_fg", "L_con_box", "L_con_patch"):
-            terms.setdefault(k, zero)
+        terms = {k: torch.stack(v).mean() if v else zero for k, v in parts.items()}
         terms["L"] = terms["L_pred"] + lc.c1 * terms["L_con"]
         return terms, outs
 

@@ -79,6 +79,15 @@ class DynamicsConfig:
         "step from the predicted boxes. Look-blind: masks only, no features")
     context_scale: float = option(2.5, "context: masks: the context box's side over the entity box's")
     context_latent: int = option(16, "context: masks: the size of the context's code")
+    step_input: int = option(
+        0, "feed D which predicted step it takes, a one-hot of min(k, S) at step k (S this value; 0: off, the "
+        "paper's D, which maps one state to the next the same way at every step). D reads no history, so a block "
+        "in mid-air at step 1 (falling for one step) and at step 3 (for three) look alike to it, though a fall "
+        "from rest moves 1 : 3 : 5; steps past S are taken as step S")
+
+    def __post_init__(self) -> None:
+        if self.step_input < 0:
+            raise ValueError(f"dynamics.step_input is a number of steps (0: off), got {self.step_input}")
 
     @property
     def reads_features(self) -> bool:
@@ -224,7 +233,7 @@ class Dynamics(nn.Module):
             raise ValueError(f"dynamics.context must be none or masks, got {cfg.context!r}")
         self.context = PatchEncoder(1, cfg.context_latent, 16) if cfg.context == "masks" else None
         inp = (cfg.latent + 4 + (cfg.latent if cfg.interaction == "mean" else 0) + (2 if cfg.velocity else 0)
-               + (cfg.context_latent if self.context is not None else 0))
+               + (cfg.context_latent if self.context is not None else 0) + cfg.step_input)
         layers: list[nn.Module] = [nn.Linear(inp, cfg.hidden), nn.ReLU()]
         for _ in range(cfg.layers):
             layers += [nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU()]
@@ -245,8 +254,9 @@ class Dynamics(nn.Module):
 
     def forward(self, boxes: torch.Tensor, feats: torch.Tensor, masks: torch.Tensor,
                 valid: torch.Tensor | None = None, velocity: torch.Tensor | None = None,
-                scores: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One step.
+                scores: torch.Tensor | None = None, step: int = 1
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One step, the ``step``-th predicted one (1: from the observed frame; read only with ``cfg.step_input``).
 
         boxes (B, N, 4) normalised cxcywh; feats (B, N, C, P, P); masks (B, N, P, P) probabilities;
         valid (B, N) bool; velocity (B, N, 2) the centres' last motion (read only with
@@ -281,6 +291,12 @@ class Dynamics(nn.Module):
             # An observation, not a path for gradients: D's error is not blamed on where the others were drawn.
             ctx = surroundings(boxes.detach(), masks.detach(), weights.detach(), self.cfg.context_scale, p)
             inputs.append(self.context(ctx.flatten(0, 1).to(z.dtype)).view(b, n, -1))
+        if self.cfg.step_input:
+            if step < 1:
+                raise ValueError(f"Dynamics: predicted steps count from 1, got step {step}")
+            onehot = boxes.new_zeros(b, n, self.cfg.step_input)
+            onehot[..., min(step, self.cfg.step_input) - 1] = 1
+            inputs.append(onehot)
         h = self.mlp(torch.cat(inputs, -1))
         if self.relational is not None:
             h = self.relational(h, pair_geometry(boxes, v).to(h.dtype), alive)

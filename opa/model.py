@@ -172,6 +172,7 @@ class Entities:
     # (B, N, 2): the centres' motion since the frame before as the flow measured it (model.movers, normalised);
     # None: not measured (NaN rows: likewise).
     seen: torch.Tensor | None = None
+    step: int = 0  # predicted steps since the observed frame (D's step_input reads the next one's number)
 
     @property
     def drawn(self) -> torch.Tensor:
@@ -488,8 +489,9 @@ class OPA(nn.Module):
     def advance(self, state: Entities) -> Entities:
         """D's step alone (Eq. 1): the entities at t+1, their velocity the centres' motion of this step."""
         boxes, feats, masks = self.dynamics(state.boxes, state.feats, state.masks, state.valid, state.velocity,
-                                            state.scores)
-        return Entities(boxes, feats, masks, state.valid, state.scores, velocity=boxes[..., :2] - state.boxes[..., :2])
+                                            state.scores, step=state.step + 1)
+        return Entities(boxes, feats, masks, state.valid, state.scores, velocity=boxes[..., :2] - state.boxes[..., :2],
+                        step=state.step + 1)
 
     # Evaluation hands rollout() the frames before the input frame (clips.context > 1).
     takes_history = True

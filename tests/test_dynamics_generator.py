@@ -85,6 +85,25 @@ def test_a_second_order_d_moves_by_what_it_last_moved_and_a_first_order_one_igno
         assert torch.allclose(moving, at_rest) != velocity
 
 
+def test_a_d_told_the_step_moves_each_step_its_own_way_and_takes_steps_past_s_as_s():
+    # dynamics.step_input: a fall from rest moves 1 : 3 : 5, so the same state must be free to move by step.
+    boxes, feats, masks = _state()
+    for s in (3, 0):
+        torch.manual_seed(1)
+        dyn = Dynamics(DynamicsConfig(feature_channels=8, step_input=s))
+        for p in dyn.parameters():
+            torch.nn.init.normal_(p, std=0.1)
+        moved = [dyn(boxes, feats, masks, step=k)[0] for k in (1, 2, 3, 7)]
+        assert torch.equal(moved[2], moved[3])  # past S: as step S
+        assert torch.equal(moved[0], moved[1]) == (s == 0)
+        assert torch.equal(moved[1], moved[2]) == (s == 0)
+    with pytest.raises(ValueError, match="count from 1"):
+        dyn = Dynamics(DynamicsConfig(feature_channels=8, step_input=2))
+        dyn(boxes, feats, masks, step=0)
+    with pytest.raises(ValueError, match="step_input"):
+        DynamicsConfig(step_input=-1)
+
+
 def test_an_untrained_d_with_inertia_carries_the_observed_motion_on_and_holds_still_when_held():
     # dynamics.inertia: a block seen falling keeps falling until D learns otherwise; static still holds it.
     boxes, feats, masks = _state()
@@ -126,16 +145,18 @@ def test_the_rollout_hands_d_each_step_s_motion():
         torch.nn.init.normal_(p, std=0.05)
     boxes, feats, masks = _state(b=1, c=256)
     state = Entities(boxes, feats, masks, torch.ones(1, 3, dtype=torch.bool), torch.ones(1, 3))
-    seen = []
+    seen, steps = [], []
     real_forward = model.dynamics.forward
 
-    def spy(b, f, m, valid=None, velocity=None, scores=None):
+    def spy(b, f, m, valid=None, velocity=None, scores=None, step=1):
         seen.append(velocity)
-        return real_forward(b, f, m, valid, velocity, scores)
+        steps.append(step)
+        return real_forward(b, f, m, valid, velocity, scores, step)
 
     model.dynamics.forward = spy
     with torch.no_grad():
         outs = model._roll(torch.rand(1, 3, 32, 32), state, 3)
+    assert steps == [1, 2, 3]  # what dynamics.step_input reads
     assert seen[0] is None
     for k in (1, 2):
         assert torch.allclose(seen[k], outs[k - 1]["boxes"][..., :2] - outs[k - 1]["boxes_in"][..., :2])

@@ -215,8 +215,8 @@ def test_tracked_targets_follow_the_objects_whatever_d_predicts(targets, monkeyp
                            count=torch.full((1, t), 2))
     real = model.dynamics.forward
 
-    def pushed(boxes, feats, masks, valid, velocity=None, scores=None):
-        b, f, m = real(boxes, feats, masks, valid, velocity, scores)
+    def pushed(boxes, feats, masks, valid, velocity=None, scores=None, step=1):
+        b, f, m = real(boxes, feats, masks, valid, velocity, scores, step)
         return b + torch.tensor([0.2, 0.0, 0.0, 0.0]), f, m  # every box 0.2 of the image to the right
 
     monkeypatch.setattr(model.dynamics, "forward", pushed)

@@ -12,6 +12,9 @@
 #     inertia 0.837 / 0.729 (2 seeds); cpu.yaml at two frames alone 0.772 / 0.697 (3 seeds)
 # The default D's variant gains with few steps and loses with many; this one is the best on the own look on both
 # and within 0.035 of the best on the unseen look on both.
+# On this code (L_con's targets extrapolated, cpu.yaml's), runs/qs34's data and segmenter, seeds 0 / 1: 0.679 / 0.683
+# own test, 0.711 / 0.681 unseen look (one frame, the same seeds: 0.684 / 0.728, 0.689 / 0.740; docs/results.md,
+# twenty-second session).
 include: cpu.yaml
 clips: {context: 2}
 val_clips: {context: 2, start: 2}

@@ -25,14 +25,10 @@ import math
 import torch
 from torch.utils.data import DataLoader
 
-from opa.boxes import cxcywh_to_xyxy
+from opa.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh
 from opa.checkpoint import load_run
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips, gt_since
 from opa.evaluation.prediction import MIN_MOTION, match_objects
-
-
-def _centres(boxes: torch.Tensor) -> torch.Tensor:
-    return torch.stack([(boxes[..., 0] + boxes[..., 2]) / 2, (boxes[..., 1] + boxes[..., 3]) / 2], -1)
 
 
 @torch.no_grad()
@@ -51,7 +47,7 @@ def collect(model, data: str, split: str, horizon: int) -> list[list[dict[str, f
         if gt is None:
             raise SystemExit(f"{data}: no ground truth to compare with")
         outs = model.rollout(frames[:, 1], horizon, gt_since(gt, 1))
-        c = _centres(gt["boxes"].float())  # (B, T, O, 2)
+        c = xyxy_to_cxcywh(gt["boxes"].float(), 1)[..., :2]  # (B, T, O, 2) centres, px
         for b in range(frames.shape[0]):
             vis0 = gt["visible"][b, 1] & gt["valid"][b]
             inp = cxcywh_to_xyxy(outs[0]["boxes_in"][b].float(), size)

@@ -22,7 +22,8 @@ from opa.io import read_json
 
 
 def trained_on(root: Path) -> set[str]:
-    return {v["name"] for v in read_json(root / "manifest.json")["videos"] if v["split"] in ("train", "val")}
+    st = store.Store(root)
+    return {r.name for split in ("train", "val") for r in st.videos(split)}
 
 
 def main() -> None:
@@ -35,8 +36,8 @@ def main() -> None:
     if args.out.exists():
         raise SystemExit(f"{args.out} exists: give a new folder")
     seen = set().union(*(trained_on(r) for r in args.exclude))
-    manifest = read_json(args.data / "manifest.json")
-    keep = [v["name"] for v in manifest["videos"] if v["split"] == "test" and v["name"] not in seen]
+    tests = [r.name for r in store.Store(args.data).videos("test")]
+    keep = [name for name in tests if name not in seen]
     if not keep:
         raise SystemExit(f"{args.data}: every test video is in a train or val split of {args.exclude}")
     (args.out / "videos").mkdir(parents=True)
@@ -45,9 +46,9 @@ def main() -> None:
         os.symlink(os.path.relpath(src, args.out / "videos"), args.out / "videos" / name, target_is_directory=True)
     if (args.data / "simulate.yaml").is_file():
         shutil.copy(args.data / "simulate.yaml", args.out / "simulate.yaml")
+    manifest = read_json(args.data / "manifest.json")
     store.write_manifest(args.out, producer=manifest.get("producer"), frame_size=manifest.get("frame_size"))
-    tests = sum(v["split"] == "test" for v in manifest["videos"])
-    print(f"{args.out}: {len(keep)} of {args.data}'s {tests} test videos (the others are in a train or val split "
+    print(f"{args.out}: {len(keep)} of {args.data}'s {len(tests)} test videos (the others are in a train or val split "
           f"of {', '.join(map(str, args.exclude))})")
 
 

@@ -40,10 +40,11 @@ def main() -> None:
     keep = [name for name in tests if name not in seen]
     if not keep:
         raise SystemExit(f"{args.data}: every test video is in a train or val split of {args.exclude}")
-    (args.out / "videos").mkdir(parents=True)
     for name in keep:
-        src = (args.data / "videos" / name).resolve()
-        os.symlink(os.path.relpath(src, args.out / "videos"), args.out / "videos" / name, target_is_directory=True)
+        link = store.video_dir(args.out, name)
+        link.parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(os.path.relpath(store.video_dir(args.data, name).resolve(), link.parent), link,
+                   target_is_directory=True)
     if (args.data / "simulate.yaml").is_file():
         shutil.copy(args.data / "simulate.yaml", args.out / "simulate.yaml")
     manifest = read_json(args.data / "manifest.json")

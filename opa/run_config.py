@@ -110,6 +110,10 @@ class PretrainSegConfig(RunConfig):
     skip_empty: bool = option(True, "train only on frames with a pseudo mask (Detectron2's default, as the authors')")
     weight_decay: float = option(1e-4, "weight decay")
     warmup_steps: int = option(100, "linear warm-up, then cosine decay to 0")
+    schedule: Literal["steps", "budget"] = option(
+        "steps", "how far the cosine decay has gone: steps = the share of the round's steps taken; budget = that or "
+        "the share of its max_minutes spent, whichever is larger, so a round the time bound stops early still "
+        "ends at learning rate 0 rather than wherever its cosine was (budgeted training: Li et al., ICLR 2020)")
     train_videos: int | None = option(None, "pre-train on the first N training videos only (the paper: a small set)")
     val_every: int = option(250, "steps between validations (pseudo-label loss on val) and checkpoints")
     eval_split: str = option("test", "split scored against ground truth after training")
@@ -133,6 +137,8 @@ class PretrainSegConfig(RunConfig):
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise ValueError(f"max_minutes must be positive (or unset), got {self.max_minutes}")
+        if self.schedule not in ("steps", "budget"):
+            raise ValueError(f"schedule must be steps or budget, got {self.schedule!r}")
 
 
 @dataclass

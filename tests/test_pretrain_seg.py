@@ -157,3 +157,27 @@ def test_augmented_pre_training_trains_on_the_augmented_frames_and_repeats(tiny_
     assert all(torch.equal(once[k], again[k]) for k in once)
     assert any(not torch.equal(plain[k], once[k]) for k in plain if plain[k].is_floating_point())
     assert config_lib.load(PretrainSegConfig, tmp_path / "aug" / "config.yaml").augment == aug
+
+
+def test_a_budgeted_schedule_ends_a_round_the_time_bound_stops_early_at_learning_rate_zero():
+    # On a CPU without bfloat16 units the quickstart's second round stops at about step 78 of 100, where a cosine
+    # over the steps is still at a fifth of its peak; over the budget it is at 0 when the time is spent.
+    import types
+
+    import lightning as L
+
+    from opa.training.pretrain_seg import SegmenterModule
+
+    def lr_at(schedule: str, step: int, spent: float) -> float:
+        module = SegmenterModule(_cfg(schedule=schedule, steps=100, warmup_steps=10, max_minutes=2.0, lr=1e-3))
+        timer = L.pytorch.callbacks.Timer(duration={"minutes": 2})
+        timer.time_elapsed = lambda stage="train": spent * 120.0
+        module._trainer = types.SimpleNamespace(callbacks=[timer])
+        sched = module.configure_optimizers()["lr_scheduler"]["scheduler"]
+        return 1e-3 * sched.lr_lambdas[0](step)
+
+    assert lr_at("steps", 78, spent=1.0) > 0.1e-3  # the time is spent, the cosine is not
+    assert lr_at("budget", 78, spent=1.0) == 0.0
+    assert lr_at("budget", 78, spent=0.5) == lr_at("steps", 78, spent=0.5)  # the steps lead: as before
+    assert lr_at("budget", 20, spent=0.5) < lr_at("steps", 20, spent=0.5)  # the time leads
+    assert lr_at("budget", 5, spent=0.5) == lr_at("steps", 5, spent=0.5)  # warm-up counts steps only

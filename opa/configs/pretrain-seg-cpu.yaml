@@ -15,6 +15,15 @@ batch_size: 4
 optimizer: adam
 lr: 0.0003
 warmup_steps: 50
+# budget: each round's cosine runs over its steps or its share of max_minutes, whichever runs out first, so a round
+# the time bound stops (on a CPU without bfloat16 units the quickstart's second round stops at step 80-97 of 100,
+# where a cosine over the steps is still at up to a fifth of the peak) ends at rate 0. On the quickstart's data, seeds
+# 0 / 1 / 2 (docs/results.md, twenty-fourth session), against steps: mask AP50 0.614 / 0.482 / 0.537 against 0.537 /
+# 0.466 / 0.474 on the own test split and 0.357 / 0.316 / 0.317 against 0.306 / 0.259 / 0.261 on the unseen look;
+# OPA's 7 minutes on each 0.742 / 0.808 / 0.811 against 0.778 / 0.846 / 0.938 x copy-last own test, 0.779 / 0.876 /
+# 0.839 against 0.834 / 0.742 / 0.841 unseen look (means 0.787 / 0.831 against 0.854 / 0.806). Where the steps end
+# first (a CPU with AMX) it changes nothing.
+schedule: budget
 grad_clip: 10.0
 skip_empty: true
 val_every: 250

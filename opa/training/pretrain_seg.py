@@ -70,6 +70,14 @@ class SegmenterModule(L.LightningModule):
         self.segmenter.train(was_training)
         self.log("val/L_seg", losses["L_seg"], prog_bar=True, batch_size=len(targets), sync_dist=True)
 
+    def _budget_spent(self) -> float:
+        """The share of the round's max_minutes spent (Lightning's Timer, which a resumed round restores), for
+        ``schedule: budget``; 0 with ``schedule: steps``, no time bound, or no trainer yet."""
+        if self.cfg.schedule != "budget" or not self.cfg.max_minutes or self._trainer is None:
+            return 0.0
+        timer = next((c for c in self.trainer.callbacks if isinstance(c, L.pytorch.callbacks.Timer)), None)
+        return 0.0 if timer is None else timer.time_elapsed("train") / (self.cfg.max_minutes * 60)
+
     def configure_optimizers(self):
         params = [p for p in self.segmenter.parameters() if p.requires_grad]
         if self.cfg.optimizer == "sgd":
@@ -81,7 +89,8 @@ class SegmenterModule(L.LightningModule):
         def factor(step: int) -> float:
             if step < warm:
                 return (step + 1) / warm
-            return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+            return 0.5 * (1 + math.cos(math.pi * min(1.0, max((step - warm) / max(1, total - warm),
+                                                                 self._budget_spent()))))
 
         sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

@@ -58,10 +58,10 @@ model:
   # still's centre error); mask 0.873 / 0.837, 0.900 / 0.872, 0.884 / 0.865 (794 / 704 / 649 steps; step 1 unseen
   # 0.870 / 0.894 / 0.861, centre 0.91-0.94). Better on the look training never saw with every seed, which is what
   # counts, worse on its own by 0.013 (means 0.886 / 0.858 against 0.873 / 0.899), SSIM 0.003-0.005 lower there.
-  # step_input off (D is not told which predicted step it takes): on runs/qs34's data and segmenter, seeds 0 / 1, it
-  # made OPA worse (0.700 / 0.794 against 0.684 / 0.728 own test, 0.739 / 0.808 against 0.689 / 0.740 unseen look),
-  # though it mends the oracle's step-1 overshoot (step 1 0.72-0.73 against 0.85-0.89 x copy-last own; docs/results.md,
-  # twenty-second session).
+  # step_input stays off (D is not told which predicted step it takes): set to 3 on runs/qs34's data and segmenter,
+  # seeds 0 / 1, it made OPA worse (0.700 / 0.794 against 0.684 / 0.728 own test, 0.739 / 0.808 against 0.689 /
+  # 0.740 unseen look), though it mends the oracle's step-1 overshoot (step 1 0.72-0.73 against 0.85-0.89 x
+  # copy-last own; docs/results.md, twenty-second session).
   dynamics: {latent: 64, hidden: 64, layers: 4, inputs: mask, features: carry, interaction: attention}
   # Each object and its mask are drawn straight from the last real frame by one warp from its box to the
   # predicted one (appearance warp; F's correction on top), the masks sharpened on the frame's edges (guided)

@@ -160,8 +160,8 @@ def test_augmented_pre_training_trains_on_the_augmented_frames_and_repeats(tiny_
 
 
 def test_a_budgeted_schedule_ends_a_round_the_time_bound_stops_early_at_learning_rate_zero():
-    # On a CPU without bfloat16 units the quickstart's second round stops at about step 78 of 100, where a cosine
-    # over the steps is still at a fifth of its peak; over the budget it is at 0 when the time is spent.
+    # On a CPU without bfloat16 units the quickstart's second round stops at step 80-97 of 100, where a cosine over
+    # the steps can still be at a fifth of its peak; over the budget it is at 0 when the time is spent.
     import types
 
     import lightning as L

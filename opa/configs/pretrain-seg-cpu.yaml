@@ -22,7 +22,8 @@ warmup_steps: 50
 # 0.466 / 0.474 on the own test split and 0.357 / 0.316 / 0.317 against 0.306 / 0.259 / 0.261 on the unseen look;
 # OPA's 7 minutes on each 0.742 / 0.808 / 0.811 against 0.778 / 0.846 / 0.938 x copy-last own test, 0.779 / 0.876 /
 # 0.839 against 0.834 / 0.742 / 0.841 unseen look (means 0.787 / 0.831 against 0.854 / 0.806). Where the steps end
-# first (a CPU with AMX) it changes nothing.
+# first (a CPU with AMX) it changes little: the time share counts the warm-up, so early in a round that spends most of
+# its share the rate is a few percent lower.
 schedule: budget
 grad_clip: 10.0
 skip_empty: true

@@ -41,6 +41,13 @@ from opa.training.self_train import evenly_spaced
 from opa.viz import grid, overlay, write_index
 
 
+def training_seconds(trainer: L.Trainer) -> float | None:
+    """Seconds of training so far by the trainer's Timer (Lightning adds one for ``max_time`` and restores it
+    on resume); None when it has none. Both trainings' time-budgeted schedules read it."""
+    timer = next((c for c in trainer.callbacks if isinstance(c, L.pytorch.callbacks.Timer)), None)
+    return timer.time_elapsed("train") if timer is not None else None
+
+
 class SegmenterModule(L.LightningModule):
     """L_seg on pseudo-labelled frames; validation is the same loss on the val split."""
 
@@ -75,8 +82,8 @@ class SegmenterModule(L.LightningModule):
         ``schedule: budget``; 0 with ``schedule: steps``, no time bound, or no trainer yet."""
         if self.cfg.schedule != "budget" or not self.cfg.max_minutes or self._trainer is None:
             return 0.0
-        timer = next((c for c in self.trainer.callbacks if isinstance(c, L.pytorch.callbacks.Timer)), None)
-        return 0.0 if timer is None else timer.time_elapsed("train") / (self.cfg.max_minutes * 60)
+        elapsed = training_seconds(self.trainer)
+        return 0.0 if elapsed is None else elapsed / (self.cfg.max_minutes * 60)
 
     def configure_optimizers(self):
         params = [p for p in self.segmenter.parameters() if p.requires_grad]

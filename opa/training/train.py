@@ -34,7 +34,7 @@ from opa.training.cache import CachedClips, build_cache, frame_objects
 from opa.training.checkpoint_io import AtomicCheckpointIO
 from opa.training.ema import WeightEMA
 from opa.training.lightning_log import lightning_log
-from opa.training.pretrain_seg import label_file, pretrain_segmenter, warn_without_masks
+from opa.training.pretrain_seg import label_file, pretrain_segmenter, training_seconds, warn_without_masks
 from opa.viz import grid, to_uint8
 
 
@@ -102,8 +102,7 @@ class OPAModule(L.LightningModule):
     # ---- the schedule ------------------------------------------------------------------
 
     def _elapsed(self) -> float | None:
-        timer = next((c for c in self.trainer.callbacks if isinstance(c, L.pytorch.callbacks.Timer)), None)
-        return timer.time_elapsed("train") if timer is not None else None
+        return training_seconds(self.trainer)
 
     def _anneal(self) -> float:
         """optim.anneal's factor on every learning rate now: 1 until the last ``anneal`` of the run's training

@@ -14,9 +14,9 @@ import time
 import torch
 
 from opa import config as config_lib
-from opa.checkpoint import load_checkpoint
-from opa.model import OPA
-from opa.run_config import TrainConfig
+from opa.training.checkpoint import load_checkpoint
+from opa.model.opa import OPA
+from opa.training.config import TrainConfig
 
 
 def _median_s(fn, repeats: int) -> float:

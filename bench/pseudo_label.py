@@ -29,8 +29,8 @@ from torchvision.models.optical_flow import raft_small  # noqa: E402
 
 from opa.data import store  # noqa: E402
 from opa.data.clips import resize_frame  # noqa: E402
-from opa.flow import FlowConfig, flow_fn, raft_weights_path  # noqa: E402
-from opa.pseudo_labels import PseudoLabelConfig, format_quality, label_dataset  # noqa: E402
+from opa.motion.flow import FlowConfig, flow_fn, raft_weights_path  # noqa: E402
+from opa.motion.pseudo_labels import PseudoLabelConfig, format_quality, label_dataset  # noqa: E402
 
 
 def load_pairs(root: Path, limit: int | None = None) -> list[tuple]:
@@ -71,7 +71,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         if args.data is None:
-            from opa.data.simulate import SimConfig, simulate
+            from opa.data.sim.simulate import SimConfig, simulate
 
             data = tmp / "sim"
             simulate(SimConfig(videos=args.videos, seed=1, workers=min(2, args.videos)), data, log=lambda m: None)

@@ -25,7 +25,7 @@ from typing import Callable
 
 import torch
 
-from opa.segmenter import SegmenterConfig, build_segmenter
+from opa.segmenter.model import SegmenterConfig, build_segmenter
 
 
 def scene(batch: int, size: int, seed: int = 0) -> tuple[torch.Tensor, list[dict[str, torch.Tensor]]]:
@@ -58,7 +58,7 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
     from opa import config as config_lib
     from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco
     from opa.evaluation import segmentation
-    from opa.training.pretrain_seg import PretrainSegConfig, SegmenterModule, detect_fn, label_file, with_machine_precision
+    from opa.segmenter.pretrain import PretrainSegConfig, SegmenterModule, detect_fn, label_file, with_machine_precision
 
     cfg = with_machine_precision(config_lib.load(PretrainSegConfig, config, config_lib.parse_overrides(overrides)))
     torch.manual_seed(cfg.seed)

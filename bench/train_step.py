@@ -23,7 +23,7 @@ from collections import defaultdict
 import torch
 
 from opa import config as config_lib
-from opa.model import OPA, select_entities
+from opa.model.opa import OPA, select_entities
 from opa.training.cache import find_objects
 from opa.training.train import TrainConfig, build_model, uses_segmenter, with_machine_precision
 

@@ -25,8 +25,8 @@ import math
 import torch
 from torch.utils.data import DataLoader
 
-from opa.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh
-from opa.checkpoint import load_run
+from opa.model.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh
+from opa.training.checkpoint import load_run
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips, gt_since
 from opa.evaluation.prediction import MIN_MOTION, match_objects
 

@@ -16,7 +16,7 @@ import argparse
 import torch
 from torch.utils.data import DataLoader
 
-from opa.checkpoint import load_checkpoint, load_segmenter_weights
+from opa.training.checkpoint import load_checkpoint, load_segmenter_weights
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
 
 

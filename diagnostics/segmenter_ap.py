@@ -13,10 +13,10 @@ import argparse
 
 import torch
 
-from opa.checkpoint import load_segmenter
+from opa.training.checkpoint import load_segmenter
 from opa.data.coco import ground_truth_coco
-from opa.evaluation.segmentation import evaluate_detector, format_ap
-from opa.training.pretrain_seg import detect_fn
+from opa.segmenter.ap import evaluate_detector, format_ap
+from opa.segmenter.pretrain import detect_fn
 
 
 def main() -> None:

@@ -18,8 +18,8 @@ from dataclasses import replace
 import torch
 from torch.utils.data import DataLoader
 
-from opa.boxes import cxcywh_to_xyxy
-from opa.checkpoint import load_checkpoint
+from opa.model.boxes import cxcywh_to_xyxy
+from opa.training.checkpoint import load_checkpoint
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
 from opa.evaluation.prediction import match_objects, moved_objects
 

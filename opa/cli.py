@@ -29,7 +29,7 @@ def _add_config_args(p: argparse.ArgumentParser, cls: type, skip: Sequence[str] 
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from opa.data.simulate import SimConfig, simulate
+    from opa.data.sim.simulate import SimConfig, simulate
 
     cfg = _resolve(SimConfig, args)
     result = simulate(cfg, args.out)
@@ -65,7 +65,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_pseudo_label(args: argparse.Namespace) -> int:
-    from opa.pseudo_labels import PseudoLabelConfig, format_quality, label_dataset
+    from opa.motion.pseudo_labels import PseudoLabelConfig, format_quality, label_dataset
 
     if args.flow is not None:
         args.overrides = [*args.overrides, f"flow.backend={args.flow}"]
@@ -80,7 +80,7 @@ def cmd_pseudo_label(args: argparse.Namespace) -> int:
 
 
 def cmd_pretrain_seg(args: argparse.Namespace) -> int:
-    from opa.training.pretrain_seg import PretrainSegConfig, pretrain_segmenter
+    from opa.segmenter.pretrain import PretrainSegConfig, pretrain_segmenter
 
     cfg = _resolve(PretrainSegConfig, args)
     report = pretrain_segmenter(args.data, args.out, cfg)
@@ -138,7 +138,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from opa.checkpoint import export_model
+    from opa.training.checkpoint import export_model
 
     r = export_model(args.run, args.out, half=args.half)
     print(f"{r['out']}: the {r['method']} model in {r['dtype']}, {r['bytes'] / 1e6:.1f} MB (from {r['checkpoint']}, "
@@ -170,7 +170,7 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from opa.data.importers import ImportConfig
-    from opa.data.simulate import SimConfig
+    from opa.data.sim.simulate import SimConfig
 
     parser = argparse.ArgumentParser(
         prog="opa",
@@ -193,8 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p, ImportConfig)
     p.set_defaults(func=cmd_import)
 
-    from opa.pseudo_labels import PseudoLabelConfig
-    from opa.training.pretrain_seg import PretrainSegConfig
+    from opa.motion.pseudo_labels import PseudoLabelConfig
+    from opa.segmenter.pretrain import PretrainSegConfig
     from opa.training.train import METHODS, TrainConfig
 
     p = sub.add_parser("pseudo-label", help="pseudo ground-truth masks from optical flow (COCO files)",

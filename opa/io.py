@@ -123,3 +123,50 @@ def commit_dir(tmp: Path, final: Path) -> None:
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
+
+
+_MAGIC = [(b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"GIF8", "a GIF image"),
+          (b"BM", "a BMP image"), (b"\x1aE\xdf\xa3", "a Matroska/WebM video"), (b"%PDF", "a PDF document"),
+          (b"\x1f\x8b", "a gzip file"), (b"\x93NUMPY", "a NumPy array file")]
+
+
+def read_torch_file(path: str | Path, wanted: str, map_location: str = "cpu") -> Any:
+    """``torch.load`` of ``path``; a file torch cannot read is a ValueError saying what the file is instead."""
+    import torch  # here, not at the top: image and JSON I/O need no torch
+
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(16)
+    is_zip = head.startswith(b"PK\x03\x04")  # torch.save's format since 1.6
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True, mmap=is_zip)
+    except Exception as err:  # noqa: BLE001 - whatever torch says, the user gets one line about the file
+        said = first_sentence(err)
+        what = _sniff(head)
+        if what is None and "unsupported global" in str(err).lower():
+            what = "a pickle of Python objects beyond weights and plain data, which opa does not unpickle"
+        elif what is None and is_zip:
+            what = f"a damaged or truncated file (torch.load: {said})"
+        raise ValueError(f"{path}: {what or f'not a torch file (torch.load: {said})'}, not {wanted}") from None
+
+
+def _sniff(head: bytes) -> str | None:
+    if not head:
+        return "an empty file"
+    for magic, what in _MAGIC:
+        if head.startswith(magic):
+            return what
+    if head[4:8] == b"ftyp":
+        return "an MP4/MOV video"
+    if head.startswith(b"RIFF"):
+        return "a RIFF file (AVI, WAV or WebP)"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    return "a text file" if all(c.isprintable() or c in "\r\n\t" for c in text) else None
+
+
+def first_sentence(err: BaseException) -> str:
+    text = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    return text.split(". ")[0][:200]

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from opa import config as config_lib
-from opa.checkpoint import checkpoint_of, load_run, run_dir_of
+from opa.training.checkpoint import checkpoint_of, load_run, run_dir_of
 from opa.data.fit import check_mode, describe, fit_image
 from opa.data.store import encode_mask
 from opa.io import atomic_write_json, read_json, write_image

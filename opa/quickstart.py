@@ -33,13 +33,13 @@ from typing import Any, Callable
 
 from opa import config as config_lib
 from opa.config import option
-from opa.data.simulate import SimConfig
-from opa.evaluation.ceilings import CEILINGS
+from opa.data.sim.simulate import SimConfig
+from opa.baselines.ceilings import CEILINGS
 from opa.evaluation.prediction import EvalConfig
 from opa.io import atomic_write_json, read_json
-from opa.precision import machine
-from opa.pseudo_labels import PseudoLabelConfig
-from opa.training.pretrain_seg import PretrainSegConfig
+from opa.runtime import machine
+from opa.motion.pseudo_labels import PseudoLabelConfig
+from opa.segmenter.pretrain import PretrainSegConfig
 from opa.training.train import TrainConfig
 
 # Every default below is read from the presets shipped in the package (opa/configs, linked as configs/): the
@@ -92,11 +92,11 @@ def _stage(log: Callable[[str], None], i: int, n: int, name: str, t0: float, bou
 def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callable[[str], None] = print
                ) -> dict[str, Any]:
     """Run (or resume) every stage into ``out``; returns timings and the evaluation report."""
-    from opa.data.simulate import simulate
+    from opa.data.sim.simulate import simulate
     from opa.evaluation.run import evaluate_run
-    from opa.pseudo_labels import format_quality, label_dataset
+    from opa.motion.pseudo_labels import format_quality, label_dataset
     from opa.report import build_report
-    from opa.training.pretrain_seg import pretrain_segmenter
+    from opa.segmenter.pretrain import pretrain_segmenter
     from opa.training.train import METHODS, train
 
     cfg = cfg or QuickstartConfig()

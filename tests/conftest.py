@@ -8,7 +8,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from opa.data.simulate import SimConfig, simulate  # noqa: E402
+from opa.data.sim.simulate import SimConfig, simulate  # noqa: E402
 
 TINY = dict(videos=5, frames=10, size=64, min_height=2, max_height=4, seed=3, splits="0.6,0.2,0.2")
 
@@ -24,7 +24,7 @@ def tiny_sim(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_labels(tiny_sim) -> Path:
     """The tiny dataset with its pseudo labels (labels/pseudo_<split>.json)."""
-    from opa.pseudo_labels import PseudoLabelConfig, label_dataset
+    from opa.motion.pseudo_labels import PseudoLabelConfig, label_dataset
 
     label_dataset(tiny_sim, PseudoLabelConfig(size=64), log=lambda msg: None)
     return tiny_sim

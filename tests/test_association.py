@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from opa.association import associate
+from opa.model.association import associate
 
 ENT = torch.tensor([[0.2, 0.2], [0.25, 0.2], [0.8, 0.8]])
 DET = torch.tensor([[0.21, 0.2], [0.75, 0.8]])

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from opa import camera
-from opa.dynamics import DynamicsConfig
-from opa.generator import GeneratorConfig
-from opa.model import OPA, ModelConfig
-from opa.pseudo_labels import PseudoLabelConfig, frame_hulls, object_flow
-from opa.segmenter import SegmenterConfig
+from opa.motion import camera
+from opa.model.dynamics import DynamicsConfig
+from opa.model.generator import GeneratorConfig
+from opa.model.opa import OPA, ModelConfig
+from opa.motion.pseudo_labels import PseudoLabelConfig, frame_hulls, object_flow
+from opa.segmenter.model import SegmenterConfig
 
 
 def _homography(dx: float, dy: float, zoom: float = 1.0, size: int = 64) -> np.ndarray:
@@ -78,7 +78,7 @@ def _textured(size: int = 64, seed: int = 0) -> np.ndarray:
 
 
 def test_pseudo_labels_find_the_moving_object_and_not_the_panning_background():
-    from opa.flow import dis_flow
+    from opa.motion.flow import dis_flow
     size = 64
     world = _textured(size + 16)
     a = world[8:8 + size, 8:8 + size].copy()
@@ -154,7 +154,7 @@ def test_predict_reads_the_context_frames_before_the_input_of_a_video(tmp_path):
 
 def test_a_run_with_the_camera_modelled_needs_two_context_frames_and_no_dynamics_stage():
     from opa import config as config_lib
-    from opa.run_config import TrainConfig
+    from opa.training.config import TrainConfig
 
     base = ["model.camera=homography", "model.copy_from=input", "model.dynamics.velocity=true"]
     with pytest.raises(ValueError, match="val_clips.context"):

@@ -19,14 +19,16 @@ import pytest
 import torch
 
 from opa import config as config_lib
-from opa.checkpoint import checkpoint_of, load_checkpoint, load_segmenter, load_segmenter_weights
+from opa.training.checkpoint import checkpoint_of, load_checkpoint, load_segmenter, load_segmenter_weights
 from opa.cli import main
 from opa.io import atomic_torch_save, read_json, write_image
-from opa.model import OPA
+from opa.model.opa import OPA
 from opa.predict import Predictor
-from opa.run_config import PretrainSegConfig, RunConfig, TrainConfig
-from opa.segmenter import build_segmenter
-from opa.training.checkpoint_io import PAUSE_ENV, AtomicCheckpointIO
+from opa.segmenter.config import PretrainSegConfig
+from opa.runtime import RunConfig
+from opa.training.config import TrainConfig
+from opa.segmenter.model import build_segmenter
+from opa.engine import PAUSE_ENV, AtomicCheckpointIO
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
 QUIET = lambda m: None  # noqa: E731
@@ -41,7 +43,7 @@ def _cfg(*overrides: str) -> TrainConfig:
 def seg_dir(tmp_path_factory) -> Iterator[Path]:
     """A pre-training folder as opa pretrain-seg leaves it: segmenter.pt (random weights: nothing here needs
     a good segmenter) and a checkpoint of the pre-training in checkpoints/last.ckpt, laid out as Lightning's."""
-    from opa.training.pretrain_seg import SegmenterModule
+    from opa.segmenter.pretrain import SegmenterModule
 
     out = tmp_path_factory.mktemp("pretrain-seg")
     seg_cfg = _cfg().model.segmenter
@@ -194,9 +196,9 @@ def test_pretrain_seg_files_given_as_a_model_say_what_they_are(seg_dir, tiny_lab
 # ---- C: one reader below training and evaluation ----------------------------------------
 
 def test_reading_models_imports_no_training_loop():
-    code = ("import sys, opa.checkpoint, opa.evaluation.run, opa.predict\n"
+    code = ("import sys, opa.training.checkpoint, opa.evaluation.run, opa.predict\n"
             "bad = [m for m in sys.modules if m.split('.')[0] in ('lightning', 'pytorch_lightning')\n"
-            "       or m in ('opa.training.train', 'opa.training.pretrain_seg')]\n"
+            "       or m in ('opa.training.train', 'opa.segmenter.pretrain')]\n"
             "print(bad); sys.exit(1 if bad else 0)\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr[-2000:]

@@ -8,7 +8,7 @@ import pytest
 from opa import config as config_lib
 from opa.config import ConfigError
 from opa.data.importers import ImportConfig
-from opa.data.simulate import SimConfig
+from opa.data.sim.simulate import SimConfig
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -56,7 +56,9 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_bfloat16_units(monkeypatc
     # On a CPU without AMX / AVX512-BF16 PyTorch emulates bfloat16 and a bf16 step is 2.4 x slower.
     import torch
 
-    from opa.run_config import TrainConfig, with_machine_precision
+    from opa.training.config import TrainConfig
+
+    from opa.runtime import with_machine_precision
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
@@ -80,7 +82,8 @@ def test_auto_precision_is_bf16_only_where_the_cpu_has_bfloat16_units(monkeypatc
 def test_shipped_run_configs_load_with_what_they_promise(name):
     # A key renamed in code must not leave a shipped config that only fails when someone runs it.
     from opa.quickstart import QuickstartConfig
-    from opa.run_config import PretrainSegConfig, TrainConfig
+    from opa.segmenter.config import PretrainSegConfig
+    from opa.training.config import TrainConfig
 
     kind = QuickstartConfig if name == "quickstart.yaml" else PretrainSegConfig if name.startswith("pretrain") \
         else TrainConfig

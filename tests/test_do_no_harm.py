@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import torch
 
-from opa.dynamics import DynamicsConfig
-from opa.generator import GeneratorConfig
-from opa.model import OPA, ModelConfig
-from opa.segmenter import SegmenterConfig
+from opa.model.dynamics import DynamicsConfig
+from opa.model.generator import GeneratorConfig
+from opa.model.opa import OPA, ModelConfig
+from opa.segmenter.model import SegmenterConfig
 
 
 def _model(**kw) -> OPA:
@@ -106,7 +106,7 @@ def test_fit_motion_needs_the_input_frame_as_the_source():
     import pytest
 
     from opa import config as config_lib
-    from opa.run_config import TrainConfig
+    from opa.training.config import TrainConfig
 
     with pytest.raises(config_lib.ConfigError, match="copy_from: input"):
         config_lib.load(TrainConfig, None, ["model.fit_motion=true", "model.copy_from=previous"])

@@ -4,8 +4,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from opa.dynamics import Dynamics, DynamicsConfig, cxcywh_to_xyxy, xyxy_to_cxcywh
-from opa.generator import Generator, GeneratorConfig, paste
+from opa.model.dynamics import Dynamics, DynamicsConfig, cxcywh_to_xyxy, xyxy_to_cxcywh
+from opa.model.generator import Generator, GeneratorConfig, paste
 
 torch.manual_seed(0)
 
@@ -135,8 +135,8 @@ def test_a_mask_only_d_moves_boxes_the_same_whatever_the_features_look_like():
 
 
 def test_the_rollout_hands_d_each_step_s_motion():
-    from opa.model import OPA, Entities, ModelConfig
-    from opa.segmenter import SegmenterConfig
+    from opa.model.opa import OPA, Entities, ModelConfig
+    from opa.segmenter.model import SegmenterConfig
 
     cfg = ModelConfig(segmenter=SegmenterConfig(backbone="resnet18", init="none", image_size=32),
                       dynamics=DynamicsConfig(feature_channels=256, velocity=True), entities=3)
@@ -291,8 +291,8 @@ def test_refinement_can_be_kept_off_the_copied_background():
 
 
 def test_unsure_detections_are_no_entities_and_then_the_frame_is_copied():
-    from opa.model import select_entities
-    from opa.segmenter import Detections
+    from opa.model.opa import select_entities
+    from opa.segmenter.model import Detections
 
     boxes = torch.tensor([[4.0, 4.0, 20.0, 20.0], [30.0, 30.0, 50.0, 50.0]])
     dets = [Detections(boxes, torch.tensor([0.95, 0.6]), torch.ones(2, 28, 28), torch.randn(2, 8, 14, 14)),

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from opa import config as config_lib
-from opa.dynamics import Dynamics, DynamicsConfig, surroundings
-from opa.model import OPA, FrameObjects
+from opa.model.dynamics import Dynamics, DynamicsConfig, surroundings
+from opa.model.opa import OPA, FrameObjects
 from opa.training.train import TrainConfig
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
@@ -153,7 +153,7 @@ def test_dynamics_share_beyond_the_cached_share_is_refused():
 
 
 def test_context_frames_start_each_entity_with_its_observed_motion():
-    from opa.model import Entities
+    from opa.model.opa import Entities
 
     model = OPA(_cfg("model.velocity_gate=0.1").model, load_init=False)
     n = 3
@@ -182,8 +182,8 @@ def test_context_needs_a_d_that_reads_velocity():
 
 @pytest.mark.parametrize("floor,matched", [(0.0, [True, True]), (0.9, [True, False])])
 def test_unsure_future_detections_are_no_targets(floor, matched):
-    from opa.model import Entities
-    from opa.segmenter import Detections
+    from opa.model.opa import Entities
+    from opa.segmenter.model import Detections
 
     model = OPA(_cfg("model.association=hungarian", "model.gate=0.1", f"model.target_min_score={floor}").model,
                 load_init=False)
@@ -258,7 +258,7 @@ def test_extrapolated_targets_keep_a_falling_block_that_passes_a_resting_one(tar
 
 
 def test_an_l1_box_term_holds_a_block_that_falls_in_fewer_than_half_of_the_cases():
-    from opa.model import Entities, _consistency
+    from opa.model.opa import Entities, _consistency
 
     # Three clips alike at the input frame: the block falls 0.09 in one of them, stays in two.
     start = torch.tensor([0.5, 0.4, 0.1, 0.1]).expand(3, 1, 4)

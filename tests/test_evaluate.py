@@ -74,7 +74,7 @@ def _moving_square(shift: int = 6):
 
 
 def test_gt_shift_moves_the_object_and_fill_repaints_what_it_uncovered():
-    from opa.evaluation.ceilings import GroundTruthShift
+    from opa.baselines.ceilings import GroundTruthShift
 
     frames, gt = _moving_square()
     image, future = frames[:, 0], frames[:, 1:]
@@ -181,7 +181,7 @@ def test_each_baseline_trains_and_predicts_frames(runs, tiny_labels):
 
 def test_oracle_entities_are_the_ground_truth_objects(runs, tiny_labels):
     from opa.data.clips import collate_clips
-    from opa.dynamics import cxcywh_to_xyxy
+    from opa.model.dynamics import cxcywh_to_xyxy
 
     model = load_checkpoint(runs / "opa-oracle" / "checkpoints" / "last.ckpt")
     ds = ClipDataset(tiny_labels, "train", CLIPS)

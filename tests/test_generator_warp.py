@@ -4,8 +4,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from opa.boxes import warp
-from opa.generator import Generator, GeneratorConfig, guided_filter
+from opa.model.boxes import warp
+from opa.model.generator import Generator, GeneratorConfig, guided_filter
 
 
 def _square_scene(size: int = 32):
@@ -133,9 +133,9 @@ def test_guided_masks_follow_the_object_edge():
 
 
 def test_an_untrained_warping_oracle_with_d_s_boxes_held_predicts_copy_last():
-    from opa.dynamics import DynamicsConfig
-    from opa.model import OPA, ModelConfig
-    from opa.segmenter import SegmenterConfig
+    from opa.model.dynamics import DynamicsConfig
+    from opa.model.opa import OPA, ModelConfig
+    from opa.segmenter.model import SegmenterConfig
 
     cfg = ModelConfig(segmenter=SegmenterConfig(backbone="resnet18", init="none", image_size=32),
                       dynamics=DynamicsConfig(feature_channels=256), entities=2, copy_from="input",
@@ -156,8 +156,8 @@ def test_an_untrained_warping_oracle_with_d_s_boxes_held_predicts_copy_last():
 def test_masks_at_28_px_follow_an_outline_that_14_px_blur():
     """generator.mask_size 28: the segmenter's own masks pasted into a 56 px box keep a 2 px notch that
     the 14 px patch mask smears."""
-    from opa.model import select_entities
-    from opa.segmenter import Detections
+    from opa.model.opa import select_entities
+    from opa.segmenter.model import Detections
 
     fine = torch.ones(1, 28, 28)
     fine[:, :, 12:14] = 0.0  # a notch 2 mask pixels wide: 4 px in a 56 px box

@@ -1,11 +1,11 @@
-"""Separating touching movers (opa.motion_split, ``opa pseudo-label --split motion``)."""
+"""Separating touching movers (opa.motion.split, ``opa pseudo-label --split motion``)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from opa.motion_split import SplitConfig, split_moving
-from opa.pseudo_labels import PseudoLabelConfig, format_quality, frame_hulls, hulls_from_flow, label_dataset, rasterize_hull
+from opa.motion.split import SplitConfig, split_moving
+from opa.motion.pseudo_labels import PseudoLabelConfig, format_quality, frame_hulls, hulls_from_flow, label_dataset, rasterize_hull
 from opa.io import read_json
 
 SIZE = 112

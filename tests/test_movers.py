@@ -9,10 +9,10 @@ import numpy as np
 import torch
 
 from opa import config as config_lib
-from opa import movers
-from opa.flow import flow_fn
-from opa.model import OPA
-from opa.segmenter import Detections
+from opa.model import movers
+from opa.motion.flow import flow_fn
+from opa.model.opa import OPA
+from opa.segmenter.model import Detections
 from opa.training.train import TrainConfig
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from opa import config as config_lib
-from opa.checkpoint import load_checkpoint
+from opa.training.checkpoint import load_checkpoint
 from opa.cli import main
 from opa.data.clips import ClipDataset, collate_clips
-from opa.run_config import TrainConfig, build_model
-from opa.simvp import SimVP
+from opa.training.config import TrainConfig, build_model
+from opa.baselines.simvp import SimVP
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
 CPU = Path(__file__).resolve().parents[1] / "configs" / "cpu.yaml"

@@ -10,7 +10,8 @@ import yaml
 from opa import config as config_lib
 from opa.config import PRESETS, ConfigError
 from opa.quickstart import QuickstartConfig
-from opa.run_config import PretrainSegConfig, TrainConfig
+from opa.segmenter.config import PretrainSegConfig
+from opa.training.config import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -6,8 +6,8 @@ import json
 import torch
 
 from opa import config as config_lib
-from opa.segmenter import SegmenterConfig
-from opa.training.pretrain_seg import PretrainSegConfig, pretrain_segmenter
+from opa.segmenter.model import SegmenterConfig
+from opa.segmenter.pretrain import PretrainSegConfig, pretrain_segmenter
 
 TINY_SEG = SegmenterConfig(backbone="resnet18", init="none", image_size=64, proposals_detect=50, rois_per_image=32)
 
@@ -49,9 +49,9 @@ def test_self_labels_add_confident_detections_that_no_motion_mask_covers(tmp_pat
     import numpy as np
 
     from opa.data import store
-    from opa.run_config import SelfTrainConfig
-    from opa.segmenter import Detections
-    from opa.training.self_train import self_labels
+    from opa.segmenter.config import SelfTrainConfig
+    from opa.segmenter.model import Detections
+    from opa.segmenter.self_train import self_labels
 
     frames = [np.full((64, 64, 3), 90, np.uint8) for _ in range(4)]
     store.write_video(tmp_path, "v", frames, {"split": "train", "source": "test"})
@@ -77,7 +77,7 @@ def test_self_labels_add_confident_detections_that_no_motion_mask_covers(tmp_pat
     assert info["round"] == 2 and info["added"] == 2 and info["score"] == 0.8 and info["overlap"] == 0.3
     assert len({a["id"] for a in coco["annotations"]}) == 4
     # A bound on the frames labelled keeps them evenly spaced.
-    from opa.training.self_train import evenly_spaced
+    from opa.segmenter.self_train import evenly_spaced
     assert evenly_spaced(list(range(10)), 4) == [0, 2, 5, 7] and evenly_spaced([1, 2], 4) == [1, 2]
     one = self_labels(tmp_path, base, detect, 64, SelfTrainConfig(score=0.8, overlap=0.3, every=2), round_=1, limit=1)
     assert [im["frame"] for im in one["images"]] == [0] and one["info"]["self_training"]["images"] == 1
@@ -86,7 +86,7 @@ def test_self_labels_add_confident_detections_that_no_motion_mask_covers(tmp_pat
 
 
 def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
-    from opa.run_config import SelfTrainConfig
+    from opa.segmenter.config import SelfTrainConfig
 
     out = tmp_path / "seg"
     cfg = _cfg(rounds=2, viz=0, self_train=SelfTrainConfig(score=0.01, overlap=1.0, every=2, steps=2),
@@ -131,7 +131,7 @@ def test_pretrain_under_bf16_autocast_trains_scores_and_draws_its_curve(tiny_lab
 
 def test_a_time_budget_ends_each_round_at_its_share_instead_of_its_steps(tiny_labels, tmp_path):
     # The quickstart bounds pre-training in minutes: a machine without bfloat16 units is ~3 x slower a step.
-    from opa.run_config import SelfTrainConfig
+    from opa.segmenter.config import SelfTrainConfig
 
     out = tmp_path / "seg"
     messages = []
@@ -166,7 +166,7 @@ def test_a_budgeted_schedule_ends_a_round_the_time_bound_stops_early_at_learning
 
     import lightning as L
 
-    from opa.training.pretrain_seg import SegmenterModule
+    from opa.segmenter.pretrain import SegmenterModule
 
     def lr_at(schedule: str, step: int, spent: float) -> float:
         module = SegmenterModule(_cfg(schedule=schedule, steps=100, warmup_steps=10, max_minutes=2.0, lr=1e-3))

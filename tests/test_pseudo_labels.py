@@ -17,9 +17,9 @@ from torchvision.models.optical_flow import raft_small  # noqa: E402
 
 from opa import config as config_lib
 from opa.data import store
-from opa.flow import FlowConfig, flow_fn
+from opa.motion.flow import FlowConfig, flow_fn
 from opa.io import read_image, read_json
-from opa.pseudo_labels import (
+from opa.motion.pseudo_labels import (
     PseudoLabelConfig,
     QualityTally,
     format_quality,
@@ -312,7 +312,7 @@ def test_label_dataset_on_simulated_stacks_and_resume(tiny_sim, tmp_path, monkey
 
     # Resume: every video is done, so nothing is labelled again and the files come out the same.
     before = (labels / "pseudo_train.json").read_bytes()
-    import opa.pseudo_labels as pl
+    import opa.motion.pseudo_labels as pl
 
     def boom(*args, **kwargs):
         raise AssertionError("a finished video was labelled again")

@@ -6,7 +6,7 @@ import os
 
 from opa import config as config_lib
 from opa.cli import main
-from opa.precision import bf16_native
+from opa.runtime import bf16_native
 from opa.quickstart import QuickstartConfig
 
 TINY_SEG = "{backbone: resnet18, init: none, image_size: 64, proposals_detect: 50, rois_per_image: 32}"

@@ -11,7 +11,7 @@ import lightning
 import pytest
 from lightning.pytorch.utilities.warnings import PossibleUserWarning
 
-from opa.training.lightning_log import lightning_log
+from opa.engine import lightning_log
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
 # What Lightning prints around a fit, for its own users: none of it may reach an opa user's terminal.

@@ -9,7 +9,7 @@ import torch
 
 from opa.data.coco import CocoInstances, ground_truth_coco
 from opa.data.store import Store, encode_mask
-from opa.evaluation.segmentation import coco_ap, detections_to_coco, evaluate_detector, mean_ap
+from opa.segmenter.ap import coco_ap, detections_to_coco, evaluate_detector, mean_ap
 
 
 def _square(size, x0, y0, x1, y1):
@@ -118,7 +118,7 @@ def test_perfect_detector_scores_one(tiny_sim):
 def test_motion_recall_counts_the_motion_masks_found_at_each_score(tmp_path):
     """opa pretrain-seg's annotation-free score: a motion mask counts as found at score s when a detection
     scoring at least s overlaps it (mask IoU >= 0.5); a frame without motion masks counts for nothing."""
-    from opa.evaluation.segmentation import motion_recall
+    from opa.segmenter.ap import motion_recall
     from opa.io import write_image
 
     a, b = _square(64, 4, 4, 28, 28), _square(64, 36, 36, 60, 60)

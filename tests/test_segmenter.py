@@ -13,7 +13,7 @@ import torch
 import torchvision
 
 from opa import config as config_lib
-from opa.segmenter import Detections, Segmenter, SegmenterConfig, build_segmenter
+from opa.segmenter.model import Detections, Segmenter, SegmenterConfig, build_segmenter
 
 SIZE = 64
 # Few proposals and RoIs keep the steps cheap; the mask head over the positive RoIs is

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from opa.cli import main
-from opa.data import simulate as sim
-from opa.data.simulate import COLORS, SimConfig, simulate
+from opa.data.sim import simulate as sim
+from opa.data.sim.simulate import COLORS, SimConfig, simulate
 from opa.data.store import Store, decode_mask, mask_box
 
 from conftest import TINY
@@ -393,7 +393,7 @@ def test_rendering_then_loading_the_detector_in_one_process(tmp_path):
     import subprocess
     import sys
 
-    code = ("from opa.data.simulate import SimConfig, simulate_video\n"
+    code = ("from opa.data.sim.simulate import SimConfig, simulate_video\n"
             "simulate_video(SimConfig(frames=2, size=32), 0)\n"
             "import torchvision.ops, torchvision.models.detection\n"
             "print('alive')\n")

@@ -4,10 +4,10 @@ from __future__ import annotations
 import torch
 from torchmetrics.functional.image import structural_similarity_index_measure
 
-from opa.dynamics import DynamicsConfig
-from opa.generator import GeneratorConfig
-from opa.model import OPA, LossConfig, ModelConfig
-from opa.segmenter import SegmenterConfig
+from opa.model.dynamics import DynamicsConfig
+from opa.model.generator import GeneratorConfig
+from opa.model.opa import OPA, LossConfig, ModelConfig
+from opa.segmenter.model import SegmenterConfig
 
 
 def _falling_block(size: int = 64, frames: int = 4):

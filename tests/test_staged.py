@@ -14,10 +14,10 @@ import torch
 from torch.utils.data import DataLoader
 
 from opa import config as config_lib
-from opa import movers
+from opa.model import movers
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
 from opa.io import read_json
-from opa.model import OPA
+from opa.model.opa import OPA
 from opa.training import cache as cache_mod
 from opa.training.cache import CacheConfig, CachedClips, build_cache, frame_objects
 from opa.training.train import TrainConfig, load_checkpoint, train
@@ -447,7 +447,7 @@ def test_a_dynamics_stage_that_needs_no_features_reads_none_and_loses_nothing(ti
 def test_mirrored_cached_clips_carry_their_objects_along_and_repeat(tiny_labels, segmenter_run, tmp_path):
     """staged.flip: a mirrored clip is a consistent clip (each object's mask, pasted at its box, lands where the
     mirrored frame has it), padding stays padding, and which clips are mirrored repeats with the seed."""
-    from opa.boxes import paste, xyxy_to_cxcywh
+    from opa.model.boxes import paste, xyxy_to_cxcywh
 
     model = _model(segmenter_run, True, "model.generator.mask_size=28")
     clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)

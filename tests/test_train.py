@@ -13,7 +13,7 @@ import torch
 
 from opa import config as config_lib
 from opa.data.clips import ClipConfig, ClipDataset
-from opa.model import OPA
+from opa.model.opa import OPA
 from opa.training import train as train_mod
 from opa.training.train import TrainConfig, load_checkpoint, train
 
@@ -180,9 +180,9 @@ def test_two_processes_on_gloo(pretrained, tiny_labels, tmp_path):
 
 
 def test_a_frozen_segmenter_stays_as_it_was_through_joint_steps_batchnorm_included():
-    from opa.dynamics import DynamicsConfig
-    from opa.model import OPA, ModelConfig
-    from opa.segmenter import SegmenterConfig
+    from opa.model.dynamics import DynamicsConfig
+    from opa.model.opa import OPA, ModelConfig
+    from opa.segmenter.model import SegmenterConfig
 
     def tensors(model):
         return {k: v.clone() for k, v in model.segmenter.state_dict().items()}

@@ -118,7 +118,7 @@ model:
   # (zeroing its box output changed nothing); at 100, 15 min on hard200 take MSE / copy-last 0.952 -> 0.904
   # on hard200's test split and 0.931 -> 0.854 on the unseen look (docs/results.md).
   loss: {c1: 1.0, c2: 1.0, alpha: 1.0, con_box: 100.0, con_patch: 0.01, seg_frames: first}
-# --model simvp (opa/simvp.py, after Gao et al. 2022): sized for a 2-core CPU, 0.64 M weights (the paper's
+# --model simvp (opa/baselines/simvp.py, after Gao et al. 2022): sized for a 2-core CPU, 0.64 M weights (the paper's
 # Moving MNIST model has hid_S 64, hid_T 256, N_T 8). bench/train_step.py --config configs/cpu.yaml --steps 15
 # method=simvp: 0.28 s/step at batch 4, 112 px, float32, 2 threads (nofactor: 0.07 s; OPA's stage 1: 1.14 s),
 # so about 3200 steps in max_minutes 15. Doubling temporal or spatial made it 2-3 x slower.

@@ -195,7 +195,7 @@ def object_errors(outs: list[dict[str, Any]], gt: dict[str, torch.Tensor], conte
     ``false_moves`` holds, per step, how far (pixels) each false entity's centre -- an entity that matched no
     object (background, a part, a shadow) -- moved from its input box: it is drawn where D puts it.
     """
-    from opa.boxes import cxcywh_to_xyxy
+    from opa.model.boxes import cxcywh_to_xyxy
 
     steps = len(outs)
     centre: list[list[float]] = [[] for _ in range(steps)]
@@ -383,7 +383,7 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
             if needs and (gt is None or (wants_masks and "masks" not in gt)):
                 raise ValueError(f"{name} needs ground truth ({'boxes and masks' if wants_masks else 'boxes'}), "
                                  f"and the {cfg.split} clips of {root} have none")
-            # Ceilings (opa.evaluation.ceilings) read the true future; no model ever does.
+            # Ceilings (opa.baselines.ceilings) read the true future; no model ever does.
             # A model that reads earlier context frames gets them and the whole clip's truth; the others
             # see the clip from the input frame on.
             c0 = clips.context - 1

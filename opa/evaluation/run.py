@@ -3,7 +3,7 @@
 A model is named by a checkpoint file, an exported model (``opa export``) or a run folder
 (``opa train --out``; its ``checkpoints/best.ckpt``, else ``last.ckpt``). Baselines are ``copy-last`` (no
 training), ``static`` (the evaluated model with its D's boxes held: what D's motion is worth), the
-ceilings ``gt-shift`` and ``gt-shift-fill`` (``opa.evaluation.ceilings``: they read the true
+ceilings ``gt-shift`` and ``gt-shift-fill`` (``opa.baselines.ceilings``: they read the true
 future, to bound what moving object pixels can buy), ``NAME=PATH``, or a bare ``NAME`` found as a run folder beside the
 evaluated run (``runs/opa`` and ``runs/nofactor``, as ``opa quickstart`` lays them out).
 """
@@ -14,12 +14,12 @@ from pathlib import Path
 from typing import Any, Callable
 
 from opa import config as config_lib
-from opa.checkpoint import checkpoint_of, load_run, run_dir_of
-from opa.evaluation.ceilings import CEILINGS
+from opa.training.checkpoint import checkpoint_of, load_run, run_dir_of
+from opa.baselines.ceilings import CEILINGS
 from opa.evaluation.figures import write_figures
 from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, finite_or_none, format_table
 from opa.io import atomic_write_json, atomic_write_text
-from opa.run_config import METHODS
+from opa.training.config import METHODS
 from opa.viz import write_index
 
 

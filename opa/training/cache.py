@@ -17,7 +17,7 @@ Layout of ``RUN/cache/<key>/``::
     masks.npy     (F, D, R, R) float16  m_seg at R = max(patch, generator.mask_size)
     feats.npy     (F, D, C, P, P) float16  f_seg (RoIAlign features)
     motion.npy    (F, D, 2) float32     model.movers only: each object's motion since the cached frame before,
-                                        px, as the flow measured it (opa.movers)
+                                        px, as the flow measured it (opa.model.movers)
     by_motion.npy (F, D) bool           model.movers only: the rows found by their motion
 
 ``key`` hashes the segmenter's weights and settings, the dataset's manifest
@@ -52,11 +52,11 @@ from opa import config as config_lib
 from opa.data import store
 from opa.data.clips import (ClipConfig, clip_indices, draw_start, gt_at_frames, motion_weights, resize_frame,
                             valid_starts)
-from opa.boxes import cxcywh_to_xyxy
+from opa.model.boxes import cxcywh_to_xyxy
 from opa.io import atomic_write_json, read_json
-from opa.model import OPA, FrameObjects, patch_mask
-from opa.precision import bf16_native
-from opa.run_config import CacheConfig  # the settings live with the run configs (``staged.cache``)
+from opa.model.opa import OPA, FrameObjects, patch_mask
+from opa.runtime import bf16_native
+from opa.training.config import CacheConfig
 
 _ARRAYS = ("frames", "boxes", "scores", "count", "masks", "feats")
 _OPTIONAL = ("motion", "by_motion")  # only in the caches of models that need them

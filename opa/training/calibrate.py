@@ -13,10 +13,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from opa.checkpoint import load_segmenter
-from opa.evaluation.segmentation import motion_recall
+from opa.training.checkpoint import load_segmenter
+from opa.segmenter.ap import motion_recall
 from opa.io import read_json
-from opa.training.pretrain_seg import detect_fn
+from opa.segmenter.pretrain import detect_fn
 
 STEP = 0.05  # min_score is lowered in steps of this
 FLOOR = 0.5  # and never below this
@@ -33,7 +33,7 @@ def candidates(start: float) -> list[float]:
 def choose_min_score(recall: dict[str, float | None], start: float, keep: float) -> float:
     """The highest of :func:`candidates` (``start`` down) at which the detections find at least ``keep`` of the
     motion masks that those scoring FLOOR or more find (``recall``: score -> share found, from
-    :func:`opa.evaluation.segmentation.motion_recall` over the same candidates)."""
+    :func:`opa.segmenter.ap.motion_recall` over the same candidates)."""
     tried = candidates(start)
     base = recall.get(f"{tried[-1]:g}")
     if base is None:

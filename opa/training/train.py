@@ -20,21 +20,24 @@ from torch.utils.data import DataLoader, Sampler
 from tqdm import tqdm
 
 from opa import config as config_lib
-from opa.checkpoint import load_checkpoint, load_segmenter_weights, read_torch_file  # noqa: F401 (re-exported)
+from opa.io import read_torch_file
+from opa.training.checkpoint import load_checkpoint, load_segmenter_weights  # noqa: F401 (re-exported)
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips, gt_since
 from opa.data.coco import moving_share
 from opa.evaluation.prediction import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
-from opa.model import OPA
-# The configs live below the training loop (opa.run_config); re-exported here for existing callers.
-from opa.run_config import (METHODS, OptimConfig, PretrainSegConfig, StagedConfig, TrainConfig,  # noqa: F401
-                            build_model, uses_ground_truth, uses_segmenter, with_machine_precision)
+from opa.model.opa import OPA
+# The configs live below the training loop (opa.training.config); re-exported here for existing callers.
+from opa.training.config import (METHODS, OptimConfig, StagedConfig, TrainConfig,  # noqa: F401
+                                 build_model, uses_ground_truth, uses_segmenter)
+from opa.segmenter.config import PretrainSegConfig
+from opa.runtime import with_machine_precision
 from opa.training import calibrate
 from opa.training.cache import CachedClips, build_cache, frame_objects
-from opa.training.checkpoint_io import AtomicCheckpointIO
+from opa.engine import AtomicCheckpointIO
 from opa.training.ema import WeightEMA
-from opa.training.lightning_log import lightning_log
-from opa.training.pretrain_seg import label_file, pretrain_segmenter, training_seconds, warn_without_masks
+from opa.engine import lightning_log
+from opa.segmenter.pretrain import label_file, pretrain_segmenter, training_seconds, warn_without_masks
 from opa.viz import grid, to_uint8
 
 

@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from opa.boxes import crop, on_rows, paste, warp
+from opa.model.boxes import crop, on_rows, paste, warp
 from opa.config import option
 
 

@@ -25,9 +25,9 @@ from tqdm import tqdm
 
 from opa.data.coco import load_image
 from opa.data.store import decode_mask
-from opa.evaluation.segmentation import detections_to_coco
+from opa.segmenter.ap import detections_to_coco
 from opa.io import atomic_write_json, read_json
-from opa.run_config import SelfTrainConfig
+from opa.segmenter.config import SelfTrainConfig
 
 Detector = Callable[[torch.Tensor], Any]
 

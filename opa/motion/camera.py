@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from opa.flow import FlowFn, dis_flow
+from opa.motion.flow import FlowFn, dis_flow
 
 Model = Literal["affine", "homography"]
 MIN_POINTS = 16  # fewer background samples than this and no motion is fitted (H = identity)
@@ -65,7 +65,7 @@ _FLOW: FlowFn | None = None
 def fit_frames(before: torch.Tensor, after: torch.Tensor, keep: torch.Tensor, model: Model = "homography"
                ) -> torch.Tensor:
     """H (B, 3, 3, float32) from ``before`` to ``after`` (B, 3, H, W in [0, 1]): :func:`fit_motion` on their
-    DIS flow (opa.flow's fine preset) at the pixels ``keep`` (B, H, W bool)."""
+    DIS flow (opa.motion.flow's fine preset) at the pixels ``keep`` (B, H, W bool)."""
     global _FLOW
     if _FLOW is None:
         _FLOW = dis_flow("fine")

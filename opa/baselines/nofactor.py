@@ -34,7 +34,7 @@ from torch import nn
 
 from opa.config import option
 from opa.data.clips import gt_since, largest_visible
-from opa.dynamics import xyxy_to_cxcywh
+from opa.model.dynamics import xyxy_to_cxcywh
 
 
 @dataclass

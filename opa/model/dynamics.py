@@ -30,8 +30,8 @@ from typing import Literal
 import torch
 from torch import nn
 
-from opa.boxes import crop, on_rows, paste
-from opa.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh  # noqa: F401  (re-exported: D's callers convert with them)
+from opa.model.boxes import crop, on_rows, paste
+from opa.model.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh  # noqa: F401  (re-exported: D's callers convert with them)
 from opa.config import option
 
 

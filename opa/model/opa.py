@@ -21,15 +21,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from opa import camera
-from opa.association import associate
+from opa.motion import camera
+from opa.model.association import associate
 from opa.config import option
 from opa.data.clips import largest_visible
-from opa.boxes import box_cover, crop, cxcywh_to_xyxy, paste, xyxy_to_cxcywh
-from opa.dynamics import Dynamics, DynamicsConfig
-from opa.generator import Generator, GeneratorConfig
-from opa import movers as movers_lib
-from opa.segmenter import Detections, Segmenter, SegmenterConfig, build_segmenter
+from opa.model.boxes import box_cover, crop, cxcywh_to_xyxy, paste, xyxy_to_cxcywh
+from opa.model.dynamics import Dynamics, DynamicsConfig
+from opa.model.generator import Generator, GeneratorConfig
+from opa.model import movers as movers_lib
+from opa.segmenter.model import Detections, Segmenter, SegmenterConfig, build_segmenter
 
 
 # The longest rollout model.fallback keeps a decision for (steps past it never fall back).
@@ -109,7 +109,7 @@ class ModelConfig:
     motion_grid: tuple[float, ...] = option(
         (0.0, 0.25, 0.5, 0.75, 1.0), "fit_motion: the scales tried (0: every box held where it was found)")
     camera: Literal["still", "affine", "homography"] = option(
-        "still", "the camera's own motion (opa.camera), with clips.context >= 2: the background's global motion "
+        "still", "the camera's own motion (opa.motion.camera), with clips.context >= 2: the background's global motion "
         "between the last two context frames, fitted by RANSAC (OpenCV) to the DIS flow of the pixels no entity's "
         "box covers, is extrapolated over the horizon (H^k at step k); the frame G copies from and the entities' "
         "boxes in it move by H^k, D works in the input frame's coordinates (its observed velocity and L_con's "
@@ -117,7 +117,7 @@ class ModelConfig:
         "(the paper); affine: rotation, scale, shift; homography: a full 3 x 3. Needs copy_from: input")
     movers: bool = option(
         False, "with clips.context >= 2: the objects that moved between the last two context frames, found by "
-        "the pseudo labels' flow rule (opa.movers), join the segmenter's detections where they overlap none of its "
+        "the pseudo labels' flow rule (opa.model.movers), join the segmenter's detections where they overlap none of its "
         "entities, with the motion the flow measured; the future frames' L_con targets include those moving since "
         "the frame before. What the segmenter misses of what already moves is then still predicted")
     hold_below: float = option(
@@ -194,7 +194,7 @@ class FrameObjects:
     feats: torch.Tensor  # (B, T, D, C, P, P)
     count: torch.Tensor  # (B, T) slots in use
     # model.movers: (B, T, D, 2) px since the frame before as the flow measured it, and (B, T, D) the rows found
-    # by their motion (opa.movers); None without.
+    # by their motion (opa.model.movers); None without.
     motion: torch.Tensor | None = None
     by_motion: torch.Tensor | None = None
 

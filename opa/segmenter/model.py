@@ -153,7 +153,7 @@ class Detections:
     scores:   (N,) probability of "object" from the box head (carries the box head's graph).
     masks:    (N, 28, 28) ``m_seg``, foreground probability in box coordinates (differentiable).
     features: (N, 256, 14, 14) ``f_seg``, the mask head's RoIAlign features (differentiable).
-    motion:   (N, 2) or None: with ``model.movers`` (opa.movers) each object's motion (dx, dy) in pixels since
+    motion:   (N, 2) or None: with ``model.movers`` (opa.model.movers) each object's motion (dx, dy) in pixels since
               the frame before, as the flow between the two frames measured it (zero: it did not move).
     by_motion: (N,) bool or None: the rows found by their motion rather than by the segmenter.
     """

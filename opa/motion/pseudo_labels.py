@@ -26,7 +26,7 @@ Choices that differ from the authors', measured on 30 simulated videos
 share of pseudo masks that match, one-to-one at IoU >= 0.5, an object that
 moved):
 
-* flow: DIS with a ``fine`` preset (opa.flow). OpenCV's medium preset stops
+* flow: DIS with a ``fine`` preset (opa.motion.flow). OpenCV's medium preset stops
   at half resolution, 56 px flow for 112 px frames, and smears the 10-30 px
   objects into blobs: moved precision 0.21 against 0.39 for ``fine``.
 * ``min_area`` 100 px at 112, not the authors' 200: the simulated objects
@@ -45,7 +45,7 @@ scenes; the quality report prints that ceiling ("bound") beside the
 flow-based numbers, and a "group" precision that credits a mask covering
 touching objects that all moved.
 
-``--split motion`` (the default; opa.motion_split) goes beyond the paper:
+``--split motion`` (the default; opa.motion.split) goes beyond the paper:
 motion decides which pixels move, regions of one chromaticity decide where
 one mover ends and the next begins. Its quality file scores the paper's rule
 on the same flow too (``paper_rule``). Moved objects, precision / recall,
@@ -67,13 +67,13 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from tqdm import tqdm
 
-from opa import camera
+from opa.motion import camera
 from opa import config as config_lib
 from opa.config import option
 from opa.data import store
 from opa.data.clips import resize_frame
-from opa.flow import FlowConfig, FlowFn, flow_fn, raft_weights_path
-from opa.motion_split import SplitConfig, split_moving
+from opa.motion.flow import FlowConfig, FlowFn, flow_fn, raft_weights_path
+from opa.motion.split import SplitConfig, split_moving
 from opa.io import atomic_write_bytes, atomic_write_json, encode_png, read_json
 
 CATEGORY = {"id": 1, "name": "object"}
@@ -101,10 +101,10 @@ class PseudoLabelConfig:
                          "(masks stay frame t's; the last gap frames get none)")
     camera: Literal["still", "moving", "auto"] = option(
         "auto", "still: flow is the objects' motion (the paper); moving: the background's global motion (a RANSAC "
-        "homography of the flow, opa.camera) is taken out of the flow before the threshold; auto: taken out of "
+        "homography of the flow, opa.motion.camera) is taken out of the flow before the threshold; auto: taken out of "
         "a frame pair's flow where it moves an image corner by more than the threshold")
     split: Literal["none", "motion"] = option("motion", "none: the paper's rule, one mask per moving component; "
-                                                        "motion: touching movers separated (opa.motion_split)")
+                                                        "motion: touching movers separated (opa.motion.split)")
     motion_split: SplitConfig = field(default_factory=SplitConfig,
                                       metadata={"help": "settings of --split motion (motion_split.cue=...)"})
     # A tuple, not a list: an immutable default, so `opa pseudo-label --help` can show it.

@@ -7,7 +7,7 @@ checkpoints, resume, progress bar, CSV logs. Afterwards the segmenter is
 scored against the simulator's ground truth with COCO AP over all objects,
 static ones included, before and after training.
 
-Beyond the paper, ``rounds`` > 1 self-trains (opa.training.self_train): each
+Beyond the paper, ``rounds`` > 1 self-trains (opa.segmenter.self_train): each
 further round fine-tunes on the motion masks plus the last round's confident
 detections of objects motion never showed, and eval.json's ``rounds`` shows
 what each round gave.
@@ -29,15 +29,15 @@ from opa import config as config_lib
 from opa.data.augment import Augmented
 from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco, load_image
 from opa.data.store import Store
-from opa.evaluation.segmentation import (binary_masks, evaluate_detector, format_ap, format_motion_recall, mean_ap,
+from opa.segmenter.ap import (binary_masks, evaluate_detector, format_ap, format_motion_recall, mean_ap,
                                         motion_recall)
-from opa.checkpoint import read_torch_file
-from opa.io import atomic_torch_save, atomic_write_bytes, atomic_write_json, read_image, read_json, write_image
-from opa.run_config import PretrainSegConfig, with_machine_precision  # noqa: F401 (PretrainSegConfig re-exported)
-from opa.segmenter import Segmenter, build_segmenter
-from opa.training.checkpoint_io import AtomicCheckpointIO
-from opa.training.lightning_log import lightning_log
-from opa.training.self_train import evenly_spaced
+from opa.io import atomic_torch_save, atomic_write_bytes, atomic_write_json, read_image, read_json, read_torch_file, write_image
+from opa.segmenter.config import PretrainSegConfig
+from opa.runtime import with_machine_precision
+from opa.segmenter.model import Segmenter, build_segmenter
+from opa.engine import AtomicCheckpointIO
+from opa.engine import lightning_log
+from opa.segmenter.self_train import evenly_spaced
 from opa.viz import grid, overlay, write_index
 
 
@@ -341,14 +341,14 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
 
     One round (the paper) trains in ``out`` itself. With more, round r trains
     in ``out/round<r>``; after it, its segmenter labels the training frames
-    (opa.training.self_train) and round r+1 fine-tunes its weights on those
+    (opa.segmenter.self_train) and round r+1 fine-tunes its weights on those
     labels. ``out/segmenter.pt`` is the last round's; ``out/eval.json`` holds
     AP before training, after the last round, and per round under ``rounds``,
     and the share of the val split's motion masks found by score
     (``motion_recall``: no ground truth needed).
     Every round resumes where it stopped; finished rounds are not rerun.
     """
-    from opa.training.self_train import write_self_labels
+    from opa.segmenter.self_train import write_self_labels
 
     root, out = Path(root), Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -19,9 +19,9 @@ from typing import Any
 import torch
 
 from opa import config as config_lib
-from opa.io import atomic_torch_save
-from opa.run_config import TrainConfig, build_model
-from opa.segmenter import SegmenterConfig, build_segmenter
+from opa.io import atomic_torch_save, first_sentence, read_torch_file
+from opa.training.config import TrainConfig, build_model
+from opa.segmenter.model import SegmenterConfig, build_segmenter
 
 EXPORT_FORMAT = "opa-model"
 EXPORT_NAME = "model.pt"
@@ -38,11 +38,6 @@ KINDS = {
 TRAINED = "a trained model (an opa train checkpoint or an opa export file)"
 
 # What the first bytes of files that are not torch files say they are.
-_MAGIC = [(b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"GIF8", "a GIF image"),
-          (b"BM", "a BMP image"), (b"\x1aE\xdf\xa3", "a Matroska/WebM video"), (b"%PDF", "a PDF document"),
-          (b"\x1f\x8b", "a gzip file"), (b"\x93NUMPY", "a NumPy array file")]
-
-
 def checkpoint_of(path: str | Path, prefer: str = "best") -> Path:
     """The model file a path names: the file itself, or a run folder's best (else last) checkpoint
     (``prefer="last"``: its last, else best), else the folder's exported ``model.pt``."""
@@ -62,24 +57,6 @@ def checkpoint_of(path: str | Path, prefer: str = "best") -> Path:
 def run_dir_of(checkpoint: Path) -> Path:
     """The run folder of a checkpoint (``RUN/checkpoints/x.ckpt``), else the file's folder."""
     return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
-
-
-def read_torch_file(path: str | Path, wanted: str, map_location: str = "cpu") -> Any:
-    """``torch.load`` of ``path``; a file torch cannot read is a ValueError saying what the file is instead."""
-    path = Path(path)
-    with open(path, "rb") as f:
-        head = f.read(16)
-    is_zip = head.startswith(b"PK\x03\x04")  # torch.save's format since 1.6
-    try:
-        return torch.load(path, map_location=map_location, weights_only=True, mmap=is_zip)
-    except Exception as err:  # noqa: BLE001 - whatever torch says, the user gets one line about the file
-        said = _first_sentence(err)
-        what = _sniff(head)
-        if what is None and "unsupported global" in str(err).lower():
-            what = "a pickle of Python objects beyond weights and plain data, which opa does not unpickle"
-        elif what is None and is_zip:
-            what = f"a damaged or truncated file (torch.load: {said})"
-        raise ValueError(f"{path}: {what or f'not a torch file (torch.load: {said})'}, not {wanted}") from None
 
 
 def kind_of(blob: Any) -> str:
@@ -139,7 +116,7 @@ def _load(path: Path, map_location: str = "cpu") -> tuple[Any, TrainConfig, dict
         model.load_state_dict(weights)  # float16 exports are copied into the float32 model
     except RuntimeError as err:
         raise ValueError(f"{path}: its weights do not fit the model its config describes "
-                         f"({_first_sentence(err)})") from None
+                         f"({first_sentence(err)})") from None
     return model.eval(), cfg, blob
 
 
@@ -173,7 +150,7 @@ def load_segmenter_weights(model: Any, path: str | Path) -> Path:
         model.segmenter.load_state_dict(blob["state_dict"])
     except RuntimeError as err:
         raise ValueError(f"{path}: its weights do not fit model.segmenter "
-                         f"({_first_sentence(err)})") from None
+                         f"({first_sentence(err)})") from None
     return path
 
 
@@ -185,7 +162,7 @@ def load_segmenter(path: str | Path) -> Any:
     try:
         seg.load_state_dict(blob["state_dict"])
     except RuntimeError as err:
-        raise ValueError(f"{path}: its weights do not fit its own settings ({_first_sentence(err)})") from None
+        raise ValueError(f"{path}: its weights do not fit its own settings ({first_sentence(err)})") from None
     return seg.eval()
 
 
@@ -256,25 +233,3 @@ def export_model(source: str | Path, out: str | Path | None = None, half: bool =
                        "config": config_lib.to_dict(cfg), "state_dict": weights, "source": source_info}, out)
     return {"out": out, "checkpoint": ckpt, "method": cfg.method, "dtype": str(dtype).split(".")[1],
             "bytes": out.stat().st_size, "checkpoint_bytes": ckpt.stat().st_size}
-
-
-def _sniff(head: bytes) -> str | None:
-    if not head:
-        return "an empty file"
-    for magic, what in _MAGIC:
-        if head.startswith(magic):
-            return what
-    if head[4:8] == b"ftyp":
-        return "an MP4/MOV video"
-    if head.startswith(b"RIFF"):
-        return "a RIFF file (AVI, WAV or WebP)"
-    try:
-        text = head.decode("utf-8")
-    except UnicodeDecodeError:
-        return None
-    return "a text file" if all(c.isprintable() or c in "\r\n\t" for c in text) else None
-
-
-def _first_sentence(err: BaseException) -> str:
-    text = (str(err).strip().splitlines() or [type(err).__name__])[0]
-    return text.split(". ")[0][:200]

@@ -65,7 +65,7 @@ def dis_flow(preset: str = "fine") -> FlowFn:
 
     On the simulated stacks at 112 px, the fine preset about doubles the share
     of pseudo masks that match a moving object against OpenCV's medium preset
-    (numbers in opa.pseudo_labels' docstring), at about 100 frame pairs/s
+    (numbers in opa.motion.pseudo_labels' docstring), at about 100 frame pairs/s
     against 600 on 2 CPU cores (bench/pseudo_label.py).
     """
     presets = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,

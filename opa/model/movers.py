@@ -7,7 +7,7 @@ squared error over the predicted frames 6, 8, 10 lies on the objects that moved 
 frames 2 and 4 (the quickstart's hard-look test split, docs/results.md, eleventh session),
 while the segmenter misses about half of the moving objects on a look it never saw.
 
-The rule is the pseudo labels' own (opa.pseudo_labels: flow, threshold, components, movers
+The rule is the pseudo labels' own (opa.motion.pseudo_labels: flow, threshold, components, movers
 split, convex hulls; the camera's motion taken out where it moves), run on the *backward*
 flow from the input frame to the one before, so the masks are the input frame's pixels and
 each comes with its motion since that frame (its pixels matched to the frame before). A
@@ -28,9 +28,9 @@ import torch
 from torchvision.ops import box_iou
 
 from opa.data.store import mask_box
-from opa.flow import FlowFn, flow_fn
-from opa.pseudo_labels import PseudoLabelConfig, frame_hulls, object_flow, rasterize_hull
-from opa.segmenter import Detections, Segmenter
+from opa.motion.flow import FlowFn, flow_fn
+from opa.motion.pseudo_labels import PseudoLabelConfig, frame_hulls, object_flow, rasterize_hull
+from opa.segmenter.model import Detections, Segmenter
 
 MOVER_SCORE = 1.0
 OVERLAP = 0.3  # box IoU above which a mover is taken to be an object the segmenter found

@@ -1,6 +1,6 @@
-# The paper's model (method notes): 112 px, ResNet-50-FPN Mask R-CNN from COCO weights,
-# patch 14, 3-step rollout from one frame, the authors' sizes; batch 1, Adam 1e-3, decay
-# 0.99 per epoch, "trained until stopped". For a GPU: accelerator=gpu precision=16-mixed.
+# The model of "Object-centric Video Prediction without Annotation" (arXiv:2105.02799): 112 px, ResNet-50-FPN
+# Mask R-CNN from COCO weights, patch 14, 3-step rollout from one frame, the authors' sizes; batch 1, Adam 1e-3,
+# decay 0.99 per epoch, "trained until stopped". For a GPU: accelerator=gpu precision=16-mixed.
 # The paper's schedule: every step joint, through Mask R-CNN.
 schedule: joint
 model:
@@ -9,12 +9,8 @@ model:
   generator: {hourglass_features: 32, hourglass_depth: 2}
   entities: 6
   association: nearest
-  # The authors' loss weights (method notes), in our units. Their box term weighs squared
-  # errors of the centre in pixels by 1e-3; our boxes are normalised by the 112 px image,
-  # so a pixel is 1/112 and the same weight is 1e-3 * 112^2 = 12.544 (their width and
-  # height, normalised as ours, never move: D keeps them fixed). Patch features 1e-6, as
-  # theirs (the same RoIAlign features). The foreground term 1e-4: theirs is an L1 on the
-  # pixels under the associated masks, ours the squared error over those pixels' area.
+  # The authors' loss weights in our units: their 1e-3 on centre errors in pixels is 1e-3 * 112^2 on our boxes,
+  # normalised by the 112 px image; patch features 1e-6 as theirs; the foreground term 1e-4.
   loss: {c1: 1.0, c2: 1.0, con_box: 12.544, con_patch: 1.0e-6, alpha: 1.0e-4}
 clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}
 val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 3}

@@ -1,4 +1,4 @@
-# The authors' segmenter fine-tuning (method notes): ResNet-50-FPN from COCO weights,
+# The authors' segmenter fine-tuning (arXiv:2105.02799): ResNet-50-FPN from COCO weights,
 # 3000 iterations of 2 images, lr 2.5e-4 (Detectron2's SGD), 128 RoIs per image.
 # Needs torchvision's maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth in TORCH_HOME/hub/checkpoints
 # (or segmenter.weights=PATH). Meant for a GPU: accelerator=gpu precision=16-mixed.

@@ -15,7 +15,8 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from opa.data.sim.simulate import SimConfig, Simulation, sample_scene, simulate  # noqa: E402
+from opa.data.sim.scene import sample_scene  # noqa: E402
+from opa.data.sim.simulate import SimConfig, Simulation, simulate  # noqa: E402
 
 
 def floor_fps(cfg: SimConfig) -> float:

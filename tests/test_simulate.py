@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from opa.cli import main
-from opa.data.sim import simulate as sim
-from opa.data.sim.simulate import COLORS, SimConfig, simulate
+from opa.data.sim import looks, scene as scene_lib, simulate as sim, textures
+from opa.data.sim.scene import COLORS
+from opa.data.sim.simulate import SimConfig, simulate
 from opa.data.store import Store, decode_mask, mask_box
 
 from conftest import TINY
@@ -206,7 +207,7 @@ def test_mixed_shapes_scene_has_supports_and_violation():
     cfg = SimConfig(shapes="ccs", max_height=6, seed=1)
     shapes, kinds = set(), set()
     for i in range(30):
-        scene = sim.sample_scene(cfg, i)
+        scene = scene_lib.sample_scene(cfg, i)
         shapes |= {o.shape for o in scene.objects}
         kinds.add(scene.violation)
         for k, o in enumerate(scene.objects[:-1], start=1):
@@ -220,7 +221,7 @@ def test_mixed_shapes_scene_has_supports_and_violation():
 def test_vcom_violation_puts_centre_of_mass_outside_support():
     cfg = SimConfig(seed=2)
     for i in range(10):
-        scene = sim.sample_scene(cfg, i)
+        scene = scene_lib.sample_scene(cfg, i)
         k = scene.level
         support, above = scene.objects[k - 1], scene.objects[k:]
         m = np.array([o.volume for o in above])
@@ -229,12 +230,12 @@ def test_vcom_violation_puts_centre_of_mass_outside_support():
         d = com - np.array(support.pos[:2])
         local = np.array([c * d[0] - s * d[1], s * d[0] + c * d[1]])
         excess = np.abs(local) - np.array(support.dims[:2]) / 2
-        assert np.isclose(excess.max(), sim.VCOM_MARGIN, atol=1e-6)
+        assert np.isclose(excess.max(), scene_lib.VCOM_MARGIN, atol=1e-6)
 
 
 def _drawn(look: str, videos: int = 40) -> dict[str, Any]:
     """What the scenes of a look drew: texture families and every randomised light and camera value."""
-    scenes = [sim.sample_scene(SimConfig(look=look, seed=5), i) for i in range(videos)]
+    scenes = [scene_lib.sample_scene(SimConfig(look=look, seed=5), i) for i in range(videos)]
     return {
         "families": {s.look[k]["kind"] for s in scenes for k in ("floor", "wall")},
         "warmth": [abs(s.look["key_light"]["warmth"]) for s in scenes],
@@ -249,8 +250,8 @@ def _drawn(look: str, videos: int = 40) -> dict[str, Any]:
 
 def test_unseen_look_draws_nothing_the_hard_look_draws():
     hard, unseen = _drawn("hard"), _drawn("unseen")
-    assert hard["families"] == set(sim.LOOKS["hard"].families)
-    assert unseen["families"] == set(sim.LOOKS["unseen"].families)
+    assert hard["families"] == set(looks.LOOKS["hard"].families)
+    assert unseen["families"] == set(looks.LOOKS["unseen"].families)
     assert not hard["families"] & unseen["families"]
     assert hard["families"] >= {"marble", "wood", "gravel", "fabric"}
     for key in ("warmth", "key_from", "ambient", "elevation", "distance", "azimuth"):
@@ -279,11 +280,11 @@ def test_hard_look_varies_textures_lights_and_camera_across_videos(tmp_path):
 
 def test_light_tint_shows_in_the_pixels():
     cfg = SimConfig(**{**TINY, "look": "hard", "frames": 1})
-    scene = sim.sample_scene(cfg, 0)
+    scene = scene_lib.sample_scene(cfg, 0)
     red_over_blue = {}
     for warmth in (-0.8, 0.8):
         look = copy.deepcopy(scene.look)
-        colour = [float(x) for x in sim.light_colour(warmth)]
+        colour = [float(x) for x in looks.light_colour(warmth)]
         for light in look["lights"]:
             light["colour"] = colour
         look["ambient_colour"] = colour
@@ -339,8 +340,8 @@ def test_textures_repeat_without_a_seam():
     # like any other place inside one (the gradient, which cannot tile, spans the room instead).
     rng = np.random.default_rng(0)
     # sorted: a set's order follows the hash seed, and with it which draw each kind got (the test was flaky).
-    for kind in sorted(set(sim.TEXTURE_FAMILIES) - {"gradient"}):
-        img = sim.make_texture(sim._sample_texture(rng, (kind,))).astype(float)
+    for kind in sorted(set(textures.TEXTURE_FAMILIES) - {"gradient"}):
+        img = textures.make_texture(looks._sample_texture(rng, (kind,))).astype(float)
         for axis in (0, 1):
             rows = np.moveaxis(img, axis, 0)
             inside = np.abs(np.diff(rows, axis=0)).mean(axis=(1, 2)).max()

@@ -181,3 +181,31 @@ def test_a_budgeted_schedule_ends_a_round_the_time_bound_stops_early_at_learning
     assert lr_at("budget", 78, spent=0.5) == lr_at("steps", 78, spent=0.5)  # the steps lead: as before
     assert lr_at("budget", 20, spent=0.5) < lr_at("steps", 20, spent=0.5)  # the time leads
     assert lr_at("budget", 5, spent=0.5) == lr_at("steps", 5, spent=0.5)  # warm-up counts steps only
+
+
+def test_a_self_training_round_with_nothing_to_learn_hands_on_the_last_segmenter(tiny_labels, tmp_path, monkeypatch):
+    from opa.segmenter import self_train
+    from opa.segmenter.config import SelfTrainConfig
+
+    real = self_train.write_self_labels
+
+    def found_nothing(labels, *args, **kwargs):  # round 1's segmenter finds no object and no frame has a motion mask
+        info = real(labels, *args, **kwargs)
+        coco = json.loads(labels.read_text())
+        labels.write_text(json.dumps({**coco, "annotations": []}))
+        return info
+
+    monkeypatch.setattr(self_train, "write_self_labels", found_nothing)
+    out, messages = tmp_path / "seg", []
+    cfg = _cfg(rounds=3, viz=0, self_train=SelfTrainConfig(steps=2), precision="32-true", eval_frames=3)
+    report = pretrain_segmenter(tiny_labels, out, cfg, log=messages.append)
+    assert (out / "segmenter.pt").read_bytes() == (out / "round1" / "segmenter.pt").read_bytes()
+    assert not (out / "round2" / "segmenter.pt").exists() and not (out / "round3").exists()
+    assert sum("round 2 of 3 skipped" in m for m in messages) == 1
+    ev = json.loads((out / "eval.json").read_text())
+    assert [e["round"] for e in ev["rounds"]] == [1] and ev["skipped_rounds"][0]["round"] == 2
+    assert report["mask_AP50"] == ev["rounds"][0]["mask_AP50"]
+
+    messages.clear()  # run again: the skip is remembered, nothing is retrained
+    pretrain_segmenter(tiny_labels, out, cfg, log=messages.append)
+    assert sum("already trained" in m for m in messages) == 1 and sum("skipped" in m for m in messages) == 1

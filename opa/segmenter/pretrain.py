@@ -106,8 +106,8 @@ class SegmenterModule(L.LightningModule):
 class APCurve(L.Callback):
     """Mask AP50 (all, static, moving objects) every ``every`` steps on a few eval frames, into ``path``.
 
-    The curve spans resumed sessions: points already in the file are kept, and
-    ``seconds`` counts training time since the round's first session began
+    The curve spans resumed runs: points already in the file are kept, and
+    ``seconds`` counts training time since the round's first run began
     (scoring time excluded).
     """
 
@@ -203,6 +203,10 @@ def detect_fn(segmenter: Segmenter, precision: str = "32-true",
     return detect
 
 
+class NoTrainingImages(ValueError):
+    """A round's labels hold no frame to train on (no motion mask, no self-label)."""
+
+
 def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, init: Path | None,
                  log=print) -> dict[str, Any]:
     """One round: train on ``labels`` (from ``init``'s weights, else from cfg.segmenter.init), write checkpoints,
@@ -218,7 +222,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     val_path = label_file(root, "val")
     val = CocoInstances(root, val_path, size) if val_path.is_file() else None
     if len(train) == 0:
-        raise ValueError(f"{labels}: no training images")
+        raise NoTrainingImages(f"{labels}: no training images")
     gen = torch.Generator().manual_seed(cfg.seed)
     train_loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, drop_last=len(train) > cfg.batch_size,
                               collate_fn=collate_instances, num_workers=cfg.num_workers, generator=gen)
@@ -268,7 +272,7 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
         trainer = L.Trainer(
             max_steps=cfg.steps, max_time={"seconds": cfg.max_minutes * 60} if cfg.max_minutes else None,
             accelerator=cfg.accelerator, devices=cfg.devices, precision=cfg.precision,
-            callbacks=callbacks, logger=L.pytorch.loggers.CSVLogger(out, name="logs"),  # a new version per session
+            callbacks=callbacks, logger=L.pytorch.loggers.CSVLogger(out, name="logs"),  # a new version per run (resuming adds one)
             val_check_interval=min(cfg.val_every, len(train_loader)) if val_loader is not None else None,
             check_val_every_n_epoch=None if val_loader is not None else 1,
             limit_val_batches=25, log_every_n_steps=min(10, cfg.steps), enable_model_summary=False,
@@ -365,6 +369,7 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
 
     rounds: list[dict[str, Any]] = []
     labels, init, info, report = base, None, None, {}
+    skipped: list[dict[str, Any]] = []
     round_steps = [cfg.steps] + [cfg.self_train.steps or cfg.steps] * (cfg.rounds - 1)
     for r in range(1, cfg.rounds + 1):
         rdir = out / f"round{r}"
@@ -373,16 +378,29 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
         done = rdir / "round.json"
         if done.is_file():
             entry = read_json(done)
-            log(f"{rdir}: round {r} already trained (mask AP50 {entry.get('mask_AP50')})")
+            if not entry.get("skipped"):
+                log(f"{rdir}: round {r} already trained (mask AP50 {entry.get('mask_AP50')})")
         else:
             log(f"round {r} of {cfg.rounds}: training on {labels}")
             if r > 1 and "after" in rounds[-1] and not (rdir / "eval_before.json").is_file():
                 rdir.mkdir(parents=True, exist_ok=True)  # the last round's result: not scored twice
                 atomic_write_json(rdir / "eval_before.json", rounds[-1]["after"])
             t0 = time.perf_counter()
-            report = _train_round(root, rdir, replace(cfg, steps=steps, max_minutes=minutes), labels, init, log)
-            entry = _round_entry(r, report, labels, report["steps"], time.perf_counter() - t0, info)
+            try:
+                report = _train_round(root, rdir, replace(cfg, steps=steps, max_minutes=minutes), labels, init, log)
+                entry = _round_entry(r, report, labels, report["steps"], time.perf_counter() - t0, info)
+            except NoTrainingImages:
+                if r == 1:
+                    raise
+                # A self-training round that found nothing to learn: the segmenter it would fine-tune is the result.
+                entry = {"round": r, "labels": str(labels), "steps": 0, "skipped": "no training images",
+                         "self_labels": info}
             atomic_write_json(done, entry)
+        if entry.get("skipped"):
+            skipped.append(entry)
+            log(f"round {r} of {cfg.rounds} skipped: {labels} holds no training images (the last round's segmenter "
+                f"found nothing to add), so round {r - 1}'s segmenter is the result")
+            break
         rounds.append(entry)
         init = rdir / "segmenter.pt"
         if r < cfg.rounds:
@@ -399,7 +417,8 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
     if "after" in rounds[-1] or last_recall:
         scores = {"before": first, "after": rounds[-1]["after"]} if "after" in rounds[-1] else {}
         atomic_write_json(out / "eval.json", {"split": cfg.eval_split, "every": cfg.eval_every, **scores,
-                                              **last_recall, "rounds": rounds})
+                                              **last_recall, "rounds": rounds,
+                                              **({"skipped_rounds": skipped} if skipped else {})})
     for e in rounds:
         if "after" in e:
             log(format_ap(e["after"], f"after round {e['round']} ({cfg.eval_split})"))

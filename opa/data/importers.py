@@ -24,9 +24,8 @@ import re
 from dataclasses import dataclass
 from itertools import chain, islice
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Literal
+from typing import Any, Iterable, Iterator, Literal
 
-import av
 import numpy as np
 from tqdm import tqdm
 
@@ -34,18 +33,15 @@ from opa import config as opa_config
 from opa.config import option
 from opa.data import store
 from opa.data.fit import FitMode, check_mode, describe, fit_image, map_points
-from opa.io import read_image, read_json
+from opa.data.video import IMAGE_EXTS, VIDEO_EXTS, Frames, Log, count_video_frames, open_video, read_images
+from opa.io import read_json
 
-VIDEO_EXTS = {".mp4", ".avi", ".mov", ".webm", ".mkv"}
-IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp"}
 CVP_FRAMES = "frc_35"
 CVP_GLOB = "rgb-cam_1-*.jpg"
 CVP_CENTRES = "cam_1.npy"
 CVP_SPLIT_FILES = (("train", "train"), ("eval", "val"), ("test", "test"))
 CVP_REFERENCE_WIDTH = 224  # CVP's box half-size of 35 px is defined at this frame width
 
-Log = Callable[[str], None]
-Frames = Iterator[tuple[int, np.ndarray]]  # (original frame index, RGB uint8 frame)
 
 
 @dataclass
@@ -226,26 +222,7 @@ def read_cvp_splits(folder: Path, log: Log) -> dict[str, str]:
     return split_of
 
 
-# ---------------------------------------------------------------- reading frames
-
-
-def _decoded(container: Any, every: int, path: Path, log: Log) -> Frames:
-    """Frames of an open PyAV container, decoded one at a time; closes it when done.
-
-    Says so when fewer frames decode than the container declares (a truncated
-    file whose index survived ends early without any decoding error).
-    """
-    declared = container.streams.video[0].frames  # 0 where the container does not say
-    count = 0
-    try:
-        for i, frame in enumerate(container.decode(video=0)):
-            count = i + 1
-            if i % every == 0:
-                yield i, frame.to_ndarray(format="rgb24")
-    finally:
-        container.close()
-    if declared and count < declared:
-        log(f"{path}: only {count} of the {declared} frames its container declares could be decoded (truncated file?)")
+# ---------------------------------------------------------------- counting frames and CVP ground truth
 
 
 def count_frames(kind: str, path: Path) -> int:
@@ -255,28 +232,7 @@ def count_frames(kind: str, path: Path) -> int:
         return len(_files(path, IMAGE_EXTS))
     if kind == "cvp":
         return len(list(path.glob(CVP_GLOB)))
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        return sum(1 for packet in container.demux(stream) if packet.size)
-
-
-def open_video(path: Path, every: int, log: Log) -> tuple[float | None, Frames]:
-    """(fps, frames) of a video file; raises if PyAV cannot open it or it has no video stream."""
-    container = av.open(str(path))
-    try:
-        stream = container.streams.video[0]
-    except IndexError:
-        container.close()
-        raise ValueError("no video stream") from None
-    stream.thread_type = "AUTO"
-    fps = float(stream.average_rate) if stream.average_rate else None
-    return fps, _decoded(container, every, path, log)
-
-
-def read_images(paths: list[Path], every: int) -> Frames:
-    """Every k-th image as RGB (grey and RGBA become RGB); skipped files are never read."""
-    for i in range(0, len(paths), every):
-        yield i, read_image(paths[i])
+    return count_video_frames(path)
 
 
 def load_centres(folder: Path, num_frames: int, log: Log) -> np.ndarray | None:

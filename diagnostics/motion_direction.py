@@ -1,4 +1,5 @@
-"""Which way does D move an object, and how far, against where it goes? (docs/results.md, twenty-first session)
+"""Which way does D move an object, and how far, against where it goes? (docs/results.md,
+"Targets sought where objects head", 2026-12-22)
 
 Issue 16 asks that the oracle's boxes (true objects in, D trained on them) be at most 0.6 x holding still's
 squared centre error at every step; at step 1 they are 0.9-1.2 x. This takes a one-frame model's rollout on
@@ -14,8 +15,10 @@ centre) with the true one d (true centre then minus at the input frame):
   MIN_MOTION px over the two frames before it, frames 2 -> 4): a fall in progress, whose speed one frame does not
   show, against one that has yet to start.
 
-    python diagnostics/motion_direction.py --checkpoint runs/qs33/runs/opa-oracle/checkpoints/last.ckpt \\
-        --data runs/qs33/data [runs/qs33/data-unseen]
+    python diagnostics/motion_direction.py --checkpoint QS/runs/opa-oracle/checkpoints/last.ckpt \\
+        --data QS/data [QS/data-unseen]
+
+(QS: an `opa quickstart --out` folder.)
 """
 from __future__ import annotations
 

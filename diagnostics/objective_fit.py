@@ -1,4 +1,5 @@
-"""Does OPA's D fit its own training objective? (docs/results.md, seventh session)
+"""Does OPA's D fit its own training objective? (docs/results.md, "Averaged weights, no joint steps on a
+frozen segmenter", 2026-12-18)
 
 Scores two checkpoints' D on L_con's box term (the model's own ``box_loss``) over a split's clips, once
 against the targets OPA trains on (the detections of each later frame, associated as ``model.targets`` and
@@ -6,8 +7,10 @@ against the targets OPA trains on (the detections of each later frame, associate
 oracle's entities and targets), each beside the same term with every box held where it was found. Both
 models get the same segmenter (``--segmenter``), so the entities and targets are the same for both.
 
-    python diagnostics/objective_fit.py --oracle runs/exp/oracle/checkpoints/last.ckpt \\
-        --opa runs/exp/opa/checkpoints/last.ckpt --data runs/qs19/data --segmenter runs/qs19/runs/pretrain-seg/segmenter.pt
+    python diagnostics/objective_fit.py --oracle QS/runs/opa-oracle/checkpoints/last.ckpt \\
+        --opa QS/runs/opa/checkpoints/last.ckpt --data QS/data --segmenter QS/runs/pretrain-seg/segmenter.pt
+
+(QS: an `opa quickstart --out` folder.)
 """
 from __future__ import annotations
 

@@ -4,8 +4,10 @@
 another set too (the unseen look, another renderer), the same way (COCO AP over all objects, static ones
 included; scores down to 0.05):
 
-    python diagnostics/segmenter_ap.py --segmenter runs/qs19/runs/pretrain-seg/segmenter.pt \\
-        --data runs/qs19/data runs/qs19/data-unseen [--split test] [--every 2]
+    python diagnostics/segmenter_ap.py --segmenter QS/runs/pretrain-seg/segmenter.pt \\
+        --data QS/data QS/data-unseen [--split test] [--every 2]
+
+(QS: an `opa quickstart --out` folder.)
 """
 from __future__ import annotations
 

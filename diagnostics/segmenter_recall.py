@@ -1,13 +1,14 @@
-"""How many of the objects that move does a segmenter find? (docs/results.md, sixth session)
+"""How many of the objects that move does a segmenter find? (docs/results.md, "The segmenter held still", 2026-12-18)
 
 For the test clips' input frames (the paper's protocol: frame 4 of 4, 6, 8, 10), the objects whose centre
 moves more than 0.5 px by the last predicted frame, and how many of them the top 6 detections scoring at
 least each threshold match (box IoU >= 0.5, one to one): what OPA's entities can be at ``model.min_score``.
 
-    python diagnostics/segmenter_recall.py --checkpoint runs/exp/opa/checkpoints/last.ckpt --data runs/qs19/data \\
-        [--segmenter runs/qs19/runs/pretrain-seg/segmenter.pt]
+    python diagnostics/segmenter_recall.py --checkpoint QS/runs/opa/checkpoints/last.ckpt --data QS/data \\
+        [--segmenter QS/runs/pretrain-seg/segmenter.pt]
 
-The segmenter is the checkpoint's (after its training), or ``--segmenter``'s weights put into it.
+QS is an `opa quickstart --out` folder. The segmenter is the checkpoint's (after its training), or
+``--segmenter``'s weights put into it.
 """
 from __future__ import annotations
 

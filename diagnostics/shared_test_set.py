@@ -6,9 +6,11 @@ videos the other trained on. Models trained on either are compared fairly only o
 This writes a data set of links to the test videos of ``--data`` whose names are in no other set's train
 or val split (``--exclude``), with its own manifest, for `opa evaluate` with several checkpoints:
 
-    python diagnostics/shared_test_set.py --data runs/qs200c/data --exclude runs/qs34/data --out runs/cmp200/data
-    opa evaluate runs/cmp200/data --checkpoint runs/qs200c/runs/opa --prefer last \\
-        --baselines copy-last,qs34=runs/qs34/runs/opa/checkpoints/last.ckpt
+    python diagnostics/shared_test_set.py --data QS200/data --exclude QS80/data --out CMP/data
+    opa evaluate CMP/data --checkpoint QS200/runs/opa --prefer last \\
+        --baselines copy-last,qs80=QS80/runs/opa/checkpoints/last.ckpt
+
+(QS200, QS80: two `opa quickstart --out` folders, e.g. 200 and 80 videos from one seed.)
 """
 from __future__ import annotations
 

@@ -1,15 +1,17 @@
-"""Which half of OPA falls short: D, or the objects it is given? (docs/results.md, sixth session)
+"""Which half of OPA falls short: D, or the objects it is given?
+
+docs/results.md, "The segmenter held still" (2026-12-18), has the answer this gave.
 
 Scores four models in one ``opa evaluate`` table: an oracle's D (trained on true objects) on the true
 objects and on the segmenter's detections, and OPA's D (trained on detections) on its detections and on
 the true objects. The checkpoints are used as trained; only where their entities come from is swapped.
 
-    python diagnostics/swap_entities.py --oracle runs/exp/oracle/checkpoints/last.ckpt \\
-        --opa runs/exp/opa/checkpoints/last.ckpt --data runs/qs19/data --out runs/exp/swap-data \\
-        [--segmenter runs/qs19/runs/pretrain-seg/segmenter.pt]
+    python diagnostics/swap_entities.py --oracle QS/runs/opa-oracle/checkpoints/last.ckpt \\
+        --opa QS/runs/opa/checkpoints/last.ckpt --data QS/data --out QS/swap-data \\
+        [--segmenter QS/runs/pretrain-seg/segmenter.pt]
 
-``--segmenter`` puts those weights into both detection-fed models (the oracle's segmenter trained on
-L_seg beside it; OPA's may have too).
+QS is an `opa quickstart --out` folder. ``--segmenter`` puts those weights into both detection-fed models
+(the oracle's segmenter trained on L_seg beside it; OPA's may have too).
 """
 from __future__ import annotations
 

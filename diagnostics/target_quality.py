@@ -1,4 +1,4 @@
-"""How good are L_con's targets? (docs/results.md, sixth session)
+"""How good are L_con's targets? (docs/results.md, "The segmenter held still", 2026-12-18)
 
 On the test clips, OPA's training loss (``OPA.losses``: entities of the input frame, each later frame's
 detections associated as ``model.targets`` and ``model.association`` say) is run once; for every entity
@@ -6,8 +6,10 @@ matched to a true object at the input frame (box IoU >= 0.5), each step's target
 that object's true centre. Printed per step, for the objects that move and those that stay: how many
 targets are missing, within 2 px, beyond 5 px, the median error, and the objects' true motion (px).
 
-    python diagnostics/target_quality.py --checkpoint runs/exp/opa/checkpoints/last.ckpt --data runs/qs19/data \\
+    python diagnostics/target_quality.py --checkpoint QS/runs/opa/checkpoints/last.ckpt --data QS/data \\
         [--targets predicted|tracked|extrapolated]
+
+(QS: an `opa quickstart --out` folder.)
 """
 from __future__ import annotations
 

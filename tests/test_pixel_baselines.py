@@ -73,7 +73,7 @@ def simvp_run(tiny_sim, tmp_path_factory) -> Iterator[Path]:
     args = ["train", str(tiny_sim), "--config", str(TINY), "--model", "simvp", "--out", str(out), "log_images=0"]
     assert main([*args, "max_epochs=1"]) == 0  # 2 steps
     first = load_checkpoint(out / "checkpoints" / "last.ckpt").state_dict()
-    torch.save(first, out / "first.pt")  # the weights where the first session ended
+    torch.save(first, out / "first.pt")  # the weights where the first run ended
     assert main([*args, "max_epochs=2", "--resume"]) == 0
     yield out
     shutil.rmtree(out.parent, ignore_errors=True)
@@ -87,7 +87,7 @@ def test_simvp_trains_checkpoints_and_resumes(simvp_run, tiny_sim):
     model = load_checkpoint(simvp_run / "checkpoints" / "last.ckpt")
     assert isinstance(model, SimVP) and model.method == "simvp" and not model.needs_gt
     first = torch.load(simvp_run / "first.pt", weights_only=True)
-    # The resumed session trained on from the first one's weights (2 more steps changed them).
+    # The resumed run trained on from the first one's weights (2 more steps changed them).
     assert any(not torch.equal(first[k], v) for k, v in model.state_dict().items())
     # Trained, it is no longer copy-last: the correction learned something.
     image = _batch(tiny_sim)["frames"][:, 0]

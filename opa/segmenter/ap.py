@@ -123,7 +123,7 @@ def motion_recall(detect: Detector, root: str | Path, labels: dict[str, Any], si
     have a mask. It needs no ground truth, so it is there for any videos. It sorts segmenters by what OPA gets
     from them where mask AP against the ground truth does not: OPA's entities are the detections above
     ``model.min_score``, and a segmenter that finds the moving objects only below it leaves them unmoved
-    (docs/results.md, seventeenth session)."""
+    (docs/results.md, "How sure the segmenter is", 2026-12-21)."""
     from pycocotools import mask as mask_utils
     from tqdm import tqdm
 

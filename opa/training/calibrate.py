@@ -4,7 +4,7 @@ OPA's entities are the detections scoring at least ``model.min_score`` (beyond t
 segmenter is unsure, the frame is copied). How confident a segmenter is depends on how it was trained:
 pre-trained in the same 7.5 minutes, the 80-video quickstart's segmenter found 79% of its val split's
 motion masks at 0.9, the 200-video one's 56% at 0.9 and 76% at 0.8, so at 0.9 its OPA left most falling
-blocks where they were (docs/results.md, seventeenth session). The rule needs no annotation: the val
+blocks where they were (docs/results.md, "How sure the segmenter is", 2026-12-21). The rule needs no annotation: the val
 split's pseudo labels (what the flow saw move) and the segmenter's detections of them.
 """
 from __future__ import annotations

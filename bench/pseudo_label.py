@@ -30,7 +30,8 @@ from torchvision.models.optical_flow import raft_small  # noqa: E402
 from opa.data import store  # noqa: E402
 from opa.data.clips import resize_frame  # noqa: E402
 from opa.motion.flow import FlowConfig, flow_fn, raft_weights_path  # noqa: E402
-from opa.motion.pseudo_labels import PseudoLabelConfig, format_quality, label_dataset  # noqa: E402
+from opa.motion.pseudo_labels import PseudoLabelConfig, label_dataset  # noqa: E402
+from opa.motion.quality import format_quality  # noqa: E402
 
 
 def load_pairs(root: Path, limit: int | None = None) -> list[tuple]:

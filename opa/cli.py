@@ -65,7 +65,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_pseudo_label(args: argparse.Namespace) -> int:
-    from opa.motion.pseudo_labels import PseudoLabelConfig, format_quality, label_dataset
+    from opa.motion.pseudo_labels import PseudoLabelConfig, label_dataset
+    from opa.motion.quality import format_quality
 
     if args.flow is not None:
         args.overrides = [*args.overrides, f"flow.backend={args.flow}"]

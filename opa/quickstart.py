@@ -94,7 +94,8 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
     """Run (or resume) every stage into ``out``; returns timings and the evaluation report."""
     from opa.data.sim.simulate import simulate
     from opa.evaluation.run import evaluate_run
-    from opa.motion.pseudo_labels import format_quality, label_dataset
+    from opa.motion.pseudo_labels import label_dataset
+    from opa.motion.quality import format_quality
     from opa.report import build_report
     from opa.segmenter.pretrain import pretrain_segmenter
     from opa.training.train import METHODS, train

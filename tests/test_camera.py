@@ -10,7 +10,8 @@ from opa.motion import camera
 from opa.model.dynamics import DynamicsConfig
 from opa.model.generator import GeneratorConfig
 from opa.model.opa import OPA, ModelConfig
-from opa.motion.pseudo_labels import PseudoLabelConfig, frame_hulls, object_flow
+from opa.motion.hulls import frame_hulls, object_flow
+from opa.motion.pseudo_labels import PseudoLabelConfig
 from opa.segmenter.model import SegmenterConfig
 
 

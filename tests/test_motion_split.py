@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 from opa.motion.split import SplitConfig, split_moving
-from opa.motion.pseudo_labels import PseudoLabelConfig, format_quality, frame_hulls, hulls_from_flow, label_dataset, rasterize_hull
+from opa.motion.hulls import frame_hulls, hulls_from_flow, rasterize_hull
+from opa.motion.pseudo_labels import PseudoLabelConfig, label_dataset
+from opa.motion.quality import format_quality
 from opa.io import read_json
 
 SIZE = 112

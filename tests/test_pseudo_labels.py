@@ -19,20 +19,9 @@ from opa import config as config_lib
 from opa.data import store
 from opa.motion.flow import FlowConfig, flow_fn
 from opa.io import read_image, read_json
-from opa.motion.pseudo_labels import (
-    PseudoLabelConfig,
-    QualityTally,
-    format_quality,
-    hulls_from_flow,
-    label_dataset,
-    masks_from_flow,
-    match_masks,
-    moved,
-    quality_numbers,
-    rasterize_hull,
-    tally_frame,
-    xywh,
-)
+from opa.motion.hulls import hulls_from_flow, masks_from_flow, rasterize_hull, xywh
+from opa.motion.pseudo_labels import PseudoLabelConfig, label_dataset
+from opa.motion.quality import QualityTally, format_quality, match_masks, moved, quality_numbers, tally_frame
 
 THR, MIN_AREA = 1.12, 200  # the paper's rule at 112 px
 

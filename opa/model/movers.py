@@ -29,7 +29,8 @@ from torchvision.ops import box_iou
 
 from opa.data.store import mask_box
 from opa.motion.flow import FlowFn, flow_fn
-from opa.motion.pseudo_labels import PseudoLabelConfig, frame_hulls, object_flow, rasterize_hull
+from opa.motion.hulls import frame_hulls, object_flow, rasterize_hull
+from opa.motion.pseudo_labels import PseudoLabelConfig
 from opa.segmenter.model import Detections, Segmenter
 
 MOVER_SCORE = 1.0

@@ -1,7 +1,11 @@
 """Configs: defaults < YAML file < flags < key=value, typed, typos rejected by name."""
 from __future__ import annotations
 
+import dataclasses
+import re
+import typing
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 
@@ -95,3 +99,65 @@ def test_shipped_run_configs_load_with_what_they_promise(name):
     if name == "quickstart.yaml":  # every stage has a wall-time bound, pre-training included
         assert cfg.pretrain.max_minutes and cfg.opa_minutes and cfg.oracle_minutes and cfg.nofactor_minutes
         assert cfg.simvp_minutes == cfg.nofactor_minutes and "simvp" in cfg.baselines  # equal baseline budgets
+
+
+def _option_keys(cls: type, documented_whole: set[type], seen: set[type], prefix: str = "") -> Iterator[str]:
+    """The dotted key of every field of ``cls``, nested dataclasses walked. A nested dataclass documented under a
+    heading of its own (``documented_whole``: TrainConfig's ``pretrain``) or already walked once (``val_clips``,
+    the same keys as ``clips``) gives its own key only."""
+    hints = typing.get_type_hints(cls)
+    for field in dataclasses.fields(cls):
+        key, tp = prefix + field.name, hints[field.name]
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+            if tp in documented_whole or tp in seen:
+                yield key
+                continue
+            seen.add(tp)
+            yield from _option_keys(tp, documented_whole, seen, key + ".")
+        else:
+            yield key
+
+
+def _documented_options(text: str) -> dict[str, set[str]]:
+    """docs/commands.md's "Every option" part: each ``### ... (SomeConfig)`` heading's list items ``- `key` ...``."""
+    part = text.split("\n## Every option", 1)
+    assert len(part) == 2, 'docs/commands.md has no "## Every option" section'
+    sections: dict[str, set[str]] = {}
+    current = None
+    for line in part[1].splitlines():
+        if line.startswith("## "):
+            break
+        heading = re.match(r"### .*\((\w+)\)\s*$", line)
+        if heading:
+            current = sections.setdefault(heading.group(1), set())
+        elif current is not None and (item := re.match(r"- `([\w.]+)`", line)):
+            current.add(item.group(1))
+    return sections
+
+
+def test_every_option_has_a_line_in_commands_md():
+    """Every config option (a field of any command's config dataclass, walked recursively) has its line in
+    docs/commands.md, under its config's heading, and no line there names an option that no longer exists."""
+    from opa.quickstart import QuickstartConfig
+
+    hints = typing.get_type_hints(QuickstartConfig)
+    nested = {hints[f.name] for f in dataclasses.fields(QuickstartConfig) if dataclasses.is_dataclass(hints[f.name])}
+    commands = [*sorted(nested, key=lambda c: c.__name__), ImportConfig, QuickstartConfig]
+    # Train's config first, so the types it shares with the others (the segmenter's, the clips') are walked in it.
+    commands.sort(key=lambda c: c.__name__ != "TrainConfig")
+    assert {c.__name__ for c in commands} >= {"TrainConfig", "PretrainSegConfig", "SimConfig", "ImportConfig",
+                                              "PseudoLabelConfig", "EvalConfig", "QuickstartConfig"}
+    documented = _documented_options((Path(__file__).resolve().parents[1] / "docs" / "commands.md").read_text())
+    seen: set[type] = set()
+    expected: dict[str, set[str]] = {}
+    for cls in commands:
+        # Fields a config inherits (RunConfig's seed, precision, ...) are documented once, under the base's heading.
+        base = next((b for b in cls.__mro__[1:] if dataclasses.is_dataclass(b)), None)
+        inherited = {f.name for f in dataclasses.fields(base)} if base else set()
+        for key in _option_keys(cls, set(commands), seen):
+            owner = base.__name__ if key in inherited else cls.__name__
+            expected.setdefault(owner, set()).add(key)
+    missing = {name: sorted(keys - documented.get(name, set())) for name, keys in expected.items()}
+    stale = {name: sorted(keys - expected.get(name, set())) for name, keys in documented.items()}
+    assert not any(missing.values()), f"options without a line in docs/commands.md's Every option: {missing}"
+    assert not any(stale.values()), f"docs/commands.md's Every option names options that do not exist: {stale}"

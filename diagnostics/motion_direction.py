@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader
 from opa.model.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh
 from opa.training.checkpoint import load_run
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips, gt_since
-from opa.evaluation.prediction import MIN_MOTION, match_objects
+from opa.evaluation.objects import MIN_MOTION, match_objects
 
 
 @torch.no_grad()

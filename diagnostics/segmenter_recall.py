@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader
 
 from opa.training.checkpoint import load_checkpoint, load_segmenter_weights
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
-from opa.evaluation.prediction import match_objects, moved_objects
+from opa.evaluation.objects import match_objects, moved_objects
 
 THRESHOLDS = (0.9, 0.7, 0.5, 0.3, 0.0)
 

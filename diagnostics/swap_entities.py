@@ -20,7 +20,8 @@ from pathlib import Path
 
 from opa import config as config_lib
 from opa.training.checkpoint import load_checkpoint, load_segmenter_weights
-from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, finite_or_none, format_table
+from opa.evaluation.loop import CopyLast, EvalConfig, evaluate
+from opa.evaluation.tables import finite_or_none, format_table
 from opa.io import atomic_write_json, atomic_write_text
 
 

@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader
 from opa.model.boxes import cxcywh_to_xyxy
 from opa.training.checkpoint import load_checkpoint
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
-from opa.evaluation.prediction import match_objects, moved_objects
+from opa.evaluation.objects import match_objects, moved_objects
 
 
 def main() -> None:

@@ -107,7 +107,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from opa.evaluation.prediction import EvalConfig, format_table
+    from opa.evaluation.loop import EvalConfig
+    from opa.evaluation.tables import format_table
     from opa.evaluation.run import evaluate_run
 
     for key in ("start", "stride", "horizon"):
@@ -156,7 +157,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_quickstart(args: argparse.Namespace) -> int:
-    from opa.evaluation.prediction import format_table
+    from opa.evaluation.tables import format_table
     from opa.quickstart import QuickstartConfig, quickstart
 
     cfg = _resolve(QuickstartConfig, args)
@@ -232,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p, TrainConfig)
     p.set_defaults(func=cmd_train)
 
-    from opa.evaluation.prediction import EvalConfig
+    from opa.evaluation.loop import EvalConfig
     from opa.quickstart import QuickstartConfig
 
     p = sub.add_parser("evaluate", help="MSE, PSNR, SSIM, LPIPS and object errors against baselines",

@@ -35,7 +35,7 @@ from opa import config as config_lib
 from opa.config import option
 from opa.data.sim.simulate import SimConfig
 from opa.baselines.ceilings import CEILINGS
-from opa.evaluation.prediction import EvalConfig
+from opa.evaluation.loop import EvalConfig
 from opa.io import atomic_write_json, read_json
 from opa.runtime import machine
 from opa.motion.pseudo_labels import PseudoLabelConfig

@@ -17,7 +17,7 @@ import html
 from pathlib import Path
 from typing import Any
 
-from opa.evaluation.prediction import fmt, metric_rows
+from opa.evaluation.tables import fmt, metric_rows
 from opa.io import atomic_write_text, read_json
 from opa.viz import save_figure
 

@@ -16,7 +16,8 @@ import torch
 from opa import config as config_lib
 from opa.cli import main
 from opa.data.clips import ClipConfig, ClipDataset
-from opa.evaluation import prediction as P
+from opa.evaluation import metrics as M
+from opa.evaluation.loop import EvalConfig
 from opa.evaluation.run import evaluate_run
 from opa.predict import Predictor, read_input, write_prediction
 from opa.report import build_report
@@ -31,24 +32,24 @@ def _cfg(*overrides: str) -> TrainConfig:
     return config_lib.load(TrainConfig, TINY, list(overrides))
 
 
-def _eval_cfg(**kw) -> P.EvalConfig:
-    return P.EvalConfig(clips=CLIPS, split="train", batch_size=2, samples=2, **kw)
+def _eval_cfg(**kw) -> EvalConfig:
+    return EvalConfig(clips=CLIPS, split="train", batch_size=2, samples=2, **kw)
 
 
 # ---- MSE over copy-last -------------------------------------------------------------------
 
 def test_ratio_to_copy_last_has_a_standard_error_paired_by_clip():
     base = torch.tensor([[1.0, 2.0], [3.0, 4.0], [2.0, 6.0]])
-    same = P.ratio_summary(base, base)
+    same = M.ratio_summary(base, base)
     assert same["ratio"] == pytest.approx(1.0) and same["stderr"] == pytest.approx(0.0, abs=1e-12)
     # Half of copy-last's error on every clip: exactly 0.5, however much the clips differ from each other.
-    half = P.ratio_summary(0.5 * base, base)
+    half = M.ratio_summary(0.5 * base, base)
     assert [s["ratio"] for s in half["per_step"]] == pytest.approx([0.5, 0.5])
     assert half["stderr"] == pytest.approx(0.0, abs=1e-12)
     # By hand: step 1 m = (1, 2, 2), c = (1, 3, 2): R = 5/6, d = m - R c = (1/6, -1/2, 1/3),
     # std(d) = sqrt(((1/6)^2 + (1/2)^2 + (1/3)^2) / 2), stderr = std(d) / (sqrt(3) * 2).
     model = torch.tensor([[1.0, 2.0], [2.0, 4.0], [2.0, 6.0]])
-    step1 = P.ratio_summary(model, base)["per_step"][0]
+    step1 = M.ratio_summary(model, base)["per_step"][0]
     assert step1["ratio"] == pytest.approx(5 / 6)
     assert step1["stderr"] == pytest.approx(math.sqrt((1 / 36 + 1 / 4 + 1 / 9) / 2) / (math.sqrt(3) * 2))
 
@@ -98,27 +99,27 @@ def test_mse_is_mean_per_pixel_on_unit_scale():
     truth = torch.zeros(1, 2, 3, 4, 4)
     pred = truth.clone()
     pred[0, 0, :, 0, 0] = 1.0  # one pixel fully wrong in step 1
-    assert P.mse_per_step(pred, truth).tolist() == [[3 / (3 * 16), 0.0]]
+    assert M.mse_per_step(pred, truth).tolist() == [[3 / (3 * 16), 0.0]]
 
 
 def test_psnr_on_known_error_and_cap_on_exact_frames():
     truth = torch.zeros(1, 2, 3, 8, 8)
     pred = truth.clone()
     pred[0, 0] = 0.1  # MSE 0.01 -> 20 dB
-    psnr = P.psnr_per_step(pred, truth)
+    psnr = M.psnr_per_step(pred, truth)
     assert psnr[0, 0].item() == pytest.approx(20.0, abs=1e-4)
-    assert psnr[0, 1].item() == P.PSNR_CAP  # an exact copy is capped, not infinite
+    assert psnr[0, 1].item() == M.PSNR_CAP  # an exact copy is capped, not infinite
 
 
 def test_ssim_of_an_image_with_itself_is_one_and_lower_for_noise():
     g = torch.Generator().manual_seed(0)
     x = torch.rand(1, 1, 3, 32, 32, generator=g)
-    assert P.ssim_per_step(x, x).item() == pytest.approx(1.0, abs=1e-6)
-    assert P.ssim_per_step(x, torch.rand(1, 1, 3, 32, 32, generator=g)).item() < 0.5
+    assert M.ssim_per_step(x, x).item() == pytest.approx(1.0, abs=1e-6)
+    assert M.ssim_per_step(x, torch.rand(1, 1, 3, 32, 32, generator=g)).item() < 0.5
 
 
 def test_standard_error_is_std_over_sqrt_n():
-    m, se = P.mean_and_stderr(torch.tensor([1.0, 2.0, 3.0, 4.0]))
+    m, se = M.mean_and_stderr(torch.tensor([1.0, 2.0, 3.0, 4.0]))
     assert m == 2.5 and se == pytest.approx(np.std([1, 2, 3, 4], ddof=1) / 2)
 
 
@@ -126,20 +127,20 @@ def test_standard_error_is_std_over_sqrt_n():
 
 def test_lpips_unavailable_names_the_file_and_place(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty"))
-    fn, msg = P.load_lpips()
+    fn, msg = M.load_lpips()
     assert fn is None
-    assert P.LPIPS_ALEXNET in msg and str(tmp_path / "empty" / "hub" / "checkpoints") in msg
+    assert M.LPIPS_ALEXNET in msg and str(tmp_path / "empty" / "hub" / "checkpoints") in msg
 
 
 def test_lpips_with_local_alexnet_weights(tmp_path, monkeypatch):
     from torchvision.models import alexnet
 
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
-    path = P.lpips_weights_path()
+    path = M.lpips_weights_path()
     path.parent.mkdir(parents=True)
     torch.manual_seed(0)
     torch.save(alexnet().state_dict(), path)
-    fn, msg = P.load_lpips()
+    fn, msg = M.load_lpips()
     assert fn is not None and str(path) in msg
     g = torch.Generator().manual_seed(1)
     a, b = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 3, 64, 64, generator=g)

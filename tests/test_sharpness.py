@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from opa.evaluation import prediction as P
+from opa.evaluation import objects as P
 
 
 def _falling_square():

@@ -373,7 +373,7 @@ def test_staged_run_goes_dynamics_stage1_joint_and_resumes_across(tiny_labels, s
 
 @pytest.mark.parametrize("method,schedule", [("opa-oracle", "staged"), ("opa", "joint")])
 def test_two_context_frames_train_and_evaluate(tiny_labels, segmenter_run, tmp_path, method, schedule):
-    from opa.evaluation.prediction import EvalConfig
+    from opa.evaluation.loop import EvalConfig
     from opa.evaluation.run import evaluate_run
     from opa.data.clips import gt_since
 
@@ -407,7 +407,7 @@ def test_two_context_frames_train_and_evaluate(tiny_labels, segmenter_run, tmp_p
 
 
 def test_fit_motion_is_fitted_at_validation_saved_said_and_reported(tiny_labels, segmenter_run, tmp_path):
-    from opa.evaluation.prediction import EvalConfig
+    from opa.evaluation.loop import EvalConfig
     from opa.evaluation.run import evaluate_run
 
     cfg = _cfg("model.fit_motion=true", "model.copy_from=input", "staged.epoch_steps=2", "max_steps=3",

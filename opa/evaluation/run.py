@@ -17,7 +17,8 @@ from opa import config as config_lib
 from opa.training.checkpoint import checkpoint_of, load_run, run_dir_of
 from opa.baselines.ceilings import CEILINGS
 from opa.evaluation.figures import write_figures
-from opa.evaluation.prediction import CopyLast, EvalConfig, evaluate, finite_or_none, format_table
+from opa.evaluation.loop import CopyLast, EvalConfig, evaluate
+from opa.evaluation.tables import finite_or_none, format_table
 from opa.io import atomic_write_json, atomic_write_text
 from opa.training.config import METHODS
 from opa.viz import write_index

@@ -24,7 +24,7 @@ from opa.io import read_torch_file
 from opa.training.checkpoint import load_checkpoint, load_segmenter_weights  # noqa: F401 (re-exported)
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips, gt_since
 from opa.data.coco import moving_share
-from opa.evaluation.prediction import copy_last, mse_per_step
+from opa.evaluation.metrics import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
 from opa.model.opa import OPA
 # The configs live below the training loop (opa.training.config); re-exported here for existing callers.

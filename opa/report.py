@@ -65,7 +65,7 @@ def metrics_table(report: dict[str, Any]) -> str:
 
 
 def loss_curve(run: Path, path: Path) -> Path | None:
-    """train/L and train/L_pred against the step, from the run's CSV logs (every session)."""
+    """train/L and train/L_pred against the step, from the run's CSV logs (logs/version_*: every start and resume of the run)."""
     files = sorted((run / "logs").glob("version_*/metrics.csv"))
     points: dict[str, list[tuple[int, float]]] = {}
     for f in files:

@@ -63,53 +63,13 @@ def test_fallback_off_never_copies_whatever_validation_said():
     assert model.fallback_steps() == []
 
 
-def test_fit_motion_scales_each_steps_motion_from_the_input_boxes_and_is_saved_with_the_model():
-    # G without its learnt parts: a box held where it was found gives its pixels back bit for bit.
-    plain = dict(generator=GeneratorConfig(appearance="warp", mask_edges="guided", fill="inpaint", correct=False,
-                                           refine=False))
-    model = _model(fit_motion=True, **plain)
-    for p in model.dynamics.parameters():  # an untrained D holds every box still: make it move them
-        torch.nn.init.normal_(p, std=0.2)
-    image = _image()
-    with torch.no_grad():
-        moved = model.rollout(image, 3, motion_scale=1.0)
-        held = model.rollout(image, 3, motion_scale=0.0)
-        half = model.rollout(image, 3, motion_scale=0.5)
-    assert moved[0]["valid"].any()
-    start = moved[0]["boxes_in"]
-    assert not torch.allclose(moved[0]["boxes"], start)
-    for out in held:  # scale 0 is copy-last exactly, boxes and all
-        assert torch.equal(out["I_hat"], image) and torch.equal(out["boxes"], start)
-    for a, b in zip(half, moved):  # scaled from the input frame's boxes, D's own rollout unchanged
-        assert torch.allclose(a["boxes"], start + 0.5 * (b["boxes"] - start), atol=1e-6)
-
-    # Validation's MSE per scale (rows: motion_grid 0, 0.25, 0.5, 0.75, 1) and step picks each step's scale.
-    mse = torch.tensor([[1.0, 3.0, 3.0], [2.0, 2.0, 3.0], [3.0, 1.0, 3.0], [3.0, 3.0, 3.0], [3.0, 3.0, 1.0]])
-    assert model.set_motion_scales(mse) == [0.0, 0.5, 1.0]
-    with torch.no_grad():
-        fitted = model.rollout(image, 3)
-    assert torch.equal(fitted[0]["I_hat"], image)
-    assert torch.equal(fitted[1]["boxes"], half[1]["boxes"]) and torch.equal(fitted[2]["I_hat"], moved[2]["I_hat"])
-
-    again = _model(fit_motion=True, **plain)
-    again.load_state_dict(model.state_dict())
-    assert again.motion_scales(3) == [0.0, 0.5, 1.0]
-    old = {k: v for k, v in model.state_dict().items() if k != "motion_scale"}  # a checkpoint from before
-    again.load_state_dict(old)
-    assert again.motion_scales(3) == [1.0, 1.0, 1.0]
-    off = _model(**plain)
-    off.load_state_dict(model.state_dict())
-    assert off.motion_scales(3) == []  # saved scales are not used where fit_motion is off
-
-
-def test_fit_motion_needs_the_input_frame_as_the_source():
-    import pytest
-
-    from opa import config as config_lib
-    from opa.training.config import TrainConfig
-
-    with pytest.raises(config_lib.ConfigError, match="copy_from: input"):
-        config_lib.load(TrainConfig, None, ["model.fit_motion=true", "model.copy_from=previous"])
+def test_a_checkpoint_saved_with_motion_scales_still_loads():
+    # Models once held per-step motion scales (a removed option) beside copy_steps: such checkpoints load.
+    model = _model()
+    state = {**model.state_dict(), "motion_scale": torch.full((64,), 0.5)}
+    again = _model()
+    again.load_state_dict(state)
+    assert "motion_scale" not in again.state_dict()
 
 
 def test_hold_below_draws_what_barely_moves_exactly_where_it_was_and_the_rest_where_d_says():

@@ -46,7 +46,7 @@ def test_dynamics_with_zero_update_returns_input_state():
 def test_dynamics_moves_only_centres_unless_resize_and_keeps_padding():
     boxes, feats, masks = _state()
     for resize in (False, True):
-        dyn = Dynamics(DynamicsConfig(feature_channels=8, resize=resize, interaction="mean"))
+        dyn = Dynamics(DynamicsConfig(feature_channels=8, resize=resize, interaction="attention"))
         for p in dyn.parameters():
             torch.nn.init.normal_(p, std=0.05)
         valid = torch.tensor([[True, True, False], [True, False, False]])
@@ -85,25 +85,6 @@ def test_a_second_order_d_moves_by_what_it_last_moved_and_a_first_order_one_igno
         assert torch.allclose(moving, at_rest) != velocity
 
 
-def test_a_d_told_the_step_moves_each_step_its_own_way_and_takes_steps_past_s_as_s():
-    # dynamics.step_input: a fall from rest moves 1 : 3 : 5, so the same state must be free to move by step.
-    boxes, feats, masks = _state()
-    for s in (3, 0):
-        torch.manual_seed(1)
-        dyn = Dynamics(DynamicsConfig(feature_channels=8, step_input=s))
-        for p in dyn.parameters():
-            torch.nn.init.normal_(p, std=0.1)
-        moved = [dyn(boxes, feats, masks, step=k)[0] for k in (1, 2, 3, 7)]
-        assert torch.equal(moved[2], moved[3])  # past S: as step S
-        assert torch.equal(moved[0], moved[1]) == (s == 0)
-        assert torch.equal(moved[1], moved[2]) == (s == 0)
-    with pytest.raises(ValueError, match="count from 1"):
-        dyn = Dynamics(DynamicsConfig(feature_channels=8, step_input=2))
-        dyn(boxes, feats, masks, step=0)
-    with pytest.raises(ValueError, match="step_input"):
-        DynamicsConfig(step_input=-1)
-
-
 def test_an_untrained_d_with_inertia_carries_the_observed_motion_on_and_holds_still_when_held():
     # dynamics.inertia: a block seen falling keeps falling until D learns otherwise; static still holds it.
     boxes, feats, masks = _state()
@@ -135,7 +116,8 @@ def test_a_mask_only_d_moves_boxes_the_same_whatever_the_features_look_like():
 
 
 def test_the_rollout_hands_d_each_step_s_motion():
-    from opa.model.opa import OPA, Entities, ModelConfig
+    from opa.model.entities import Entities
+    from opa.model.opa import OPA, ModelConfig
     from opa.segmenter.model import SegmenterConfig
 
     cfg = ModelConfig(segmenter=SegmenterConfig(backbone="resnet18", init="none", image_size=32),
@@ -145,18 +127,16 @@ def test_the_rollout_hands_d_each_step_s_motion():
         torch.nn.init.normal_(p, std=0.05)
     boxes, feats, masks = _state(b=1, c=256)
     state = Entities(boxes, feats, masks, torch.ones(1, 3, dtype=torch.bool), torch.ones(1, 3))
-    seen, steps = [], []
+    seen = []
     real_forward = model.dynamics.forward
 
-    def spy(b, f, m, valid=None, velocity=None, scores=None, step=1):
+    def spy(b, f, m, valid=None, velocity=None):
         seen.append(velocity)
-        steps.append(step)
-        return real_forward(b, f, m, valid, velocity, scores, step)
+        return real_forward(b, f, m, valid, velocity)
 
     model.dynamics.forward = spy
     with torch.no_grad():
-        outs = model._roll(torch.rand(1, 3, 32, 32), state, 3)
-    assert steps == [1, 2, 3]  # what dynamics.step_input reads
+        outs = model.unroll(torch.rand(1, 3, 32, 32), state, 3)
     assert seen[0] is None
     for k in (1, 2):
         assert torch.allclose(seen[k], outs[k - 1]["boxes"][..., :2] - outs[k - 1]["boxes_in"][..., :2])
@@ -248,35 +228,6 @@ def test_refiner_starts_as_identity_and_invalid_entities_draw_nothing():
     assert out["M_dyn"].abs().sum() == 0 and out["I_obj"].abs().sum() == 0
 
 
-def test_pixel_appearance_starts_as_copy_of_the_object():
-    g = Generator(GeneratorConfig(feature_channels=8, refine=False, appearance="features+pixels"))
-    image = torch.zeros(1, 3, 32, 32)
-    image[:, 0, 8:24, 8:24] = 0.9  # a red square
-    box = torch.tensor([[[0.5, 0.5, 0.5, 0.5]]])  # exactly the square
-    ones = torch.ones(1, 1, 14, 14)
-    out = g(image, box, ones, box, torch.randn(1, 1, 8, 14, 14), ones, torch.tensor([[True]]))
-    inner = out["I_obj"][0, :, 10:22, 10:22]
-    assert torch.allclose(inner[0], torch.full_like(inner[0], 0.9), atol=0.02)
-    assert inner[1:].abs().max() < 0.02
-
-
-def test_a_finer_pixel_crop_keeps_the_detail_of_an_object_that_has_not_moved():
-    """A 14 px patch pasted into a 48 px box blurs it; pixel_size 48 pastes it back nearly as it was."""
-    image = torch.zeros(1, 3, 64, 64)
-    stripes = (torch.arange(48) // 3 % 2).float()  # 3 px stripes: finer than a 14 px patch can hold
-    image[0, :, 8:56, 8:56] = stripes[None, None, :]
-    box = torch.tensor([[[0.5, 0.5, 0.75, 0.75]]])  # exactly the striped square
-    ones = torch.ones(1, 1, 14, 14)
-    errors = {}
-    for size in (0, 48):
-        torch.manual_seed(0)
-        g = Generator(GeneratorConfig(feature_channels=8, refine=False, appearance="features+pixels", pixel_size=size))
-        out = g(image, box, ones, box, torch.randn(1, 1, 8, 14, 14), ones, torch.tensor([[True]]))
-        errors[size] = (out["I_obj"] - image)[..., 12:52, 12:52].abs().mean().item()
-    # A sub-pixel offset between cropping and pasting leaves ~0.08 at the stripes' edges; 14 px leaves ~0.45.
-    assert errors[48] < 0.1 and errors[48] < errors[0] / 4
-
-
 def test_refinement_can_be_kept_off_the_copied_background():
     torch.manual_seed(0)
     g = Generator(GeneratorConfig(feature_channels=8, refine_background=False))
@@ -291,7 +242,7 @@ def test_refinement_can_be_kept_off_the_copied_background():
 
 
 def test_unsure_detections_are_no_entities_and_then_the_frame_is_copied():
-    from opa.model.opa import select_entities
+    from opa.model.entities import select_entities
     from opa.segmenter.model import Detections
 
     boxes = torch.tensor([[4.0, 4.0, 20.0, 20.0], [30.0, 30.0, 50.0, 50.0]])

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from opa import config as config_lib
-from opa.model.dynamics import Dynamics, DynamicsConfig, surroundings
-from opa.model.opa import OPA, FrameObjects
+from opa.model.dynamics import Dynamics, DynamicsConfig
+from opa.model.entities import FrameObjects, observe_velocity
+from opa.model.opa import OPA
 from opa.training.train import TrainConfig
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
@@ -33,11 +34,10 @@ def _moving_d(interaction: str) -> Dynamics:
     return d.eval()
 
 
-@pytest.mark.parametrize("interaction", ["attention", "graph"])
-def test_relational_d_moves_an_entity_by_where_the_others_are(interaction):
+def test_relational_d_moves_an_entity_by_where_the_others_are():
     boxes, feats, masks = _entities()
     valid = torch.tensor([[True, True, True, False], [True, True, False, False]])
-    d = _moving_d(interaction)
+    d = _moving_d("attention")
     with torch.no_grad():
         before = d(boxes, feats, masks, valid)[0]
         moved = boxes.clone()
@@ -66,36 +66,6 @@ def test_the_papers_d_keeps_entities_independent():
     moved[:, 1, :2] += 0.1
     with torch.no_grad():
         assert torch.allclose(d(boxes, feats, masks, valid)[0][:, 0], d(moved, feats, masks, valid)[0][:, 0])
-
-
-def test_the_context_shows_what_lies_around_an_entity_unsure_detections_included():
-    # Entity 0 rests on entity 1 (an unsure detection, score 0.5); slot 2 is padding (score 0).
-    boxes = torch.tensor([[[0.5, 0.4, 0.1, 0.1], [0.5, 0.5, 0.1, 0.1], [0.5, 0.3, 0.1, 0.1]]])
-    masks = torch.ones(1, 3, 14, 14)
-    ctx = surroundings(boxes, masks, torch.tensor([[1.0, 0.5, 0.0]]), 2.5, 14)[0, :, 0]
-    # Entity 0's context box spans 0.275-0.525 each way: entity 1 fills its lower rows' middle, at its score.
-    assert torch.allclose(ctx[0, -2:, 5:9], torch.full((2, 4), 0.5)) and ctx[0, -2:, :3].abs().max() == 0
-    assert ctx[0, :6].abs().max() == 0  # nothing above it: the padding slot weighs nothing
-    assert ctx[0, 6:8, 6:8].abs().max() == 0  # its own mask is not its context
-    assert ctx[1, :3].max() > 0.9 and ctx[1, -3:].abs().max() == 0  # entity 1 sees entity 0 above it
-
-    # So a D whose entities are independent still moves a block by what lies under it.
-    torch.manual_seed(0)
-    d = Dynamics(DynamicsConfig(feature_channels=8, latent=16, hidden=16, layers=1, width=16, context="masks"))
-    torch.nn.init.normal_(d.to_box.weight, std=0.5)
-    torch.nn.init.normal_(d.context.net[-2].weight, std=0.5)
-    feats, valid = torch.randn(1, 3, 8, 14, 14), torch.tensor([[True, False, False]])
-    with torch.no_grad():
-        under = d(boxes, feats, masks, valid, scores=torch.tensor([[1.0, 0.5, 0.0]]))[0][0, 0]
-        none = d(boxes, feats, masks, valid, scores=torch.tensor([[1.0, 0.0, 0.0]]))[0][0, 0]
-        plain = Dynamics(DynamicsConfig(feature_channels=8, latent=16, hidden=16, layers=1, width=16))
-        torch.nn.init.normal_(plain.to_box.weight, std=0.5)
-        a = plain(boxes, feats, masks, valid, scores=torch.tensor([[1.0, 0.5, 0.0]]))[0][0, 0]
-        b = plain(boxes, feats, masks, valid, scores=torch.tensor([[1.0, 0.0, 0.0]]))[0][0, 0]
-    assert (under - none).abs().max() > 1e-4
-    assert torch.equal(a, b)  # without it (the paper's D) nothing else is seen
-    with pytest.raises(ValueError, match="context"):
-        Dynamics(DynamicsConfig(context="features"))
 
 
 def test_slim_patch_path_keeps_the_authors_layout_by_default():
@@ -153,7 +123,7 @@ def test_dynamics_share_beyond_the_cached_share_is_refused():
 
 
 def test_context_frames_start_each_entity_with_its_observed_motion():
-    from opa.model.opa import Entities
+    from opa.model.entities import Entities
 
     model = OPA(_cfg("model.velocity_gate=0.1").model, load_init=False)
     n = 3
@@ -168,10 +138,10 @@ def test_context_frames_start_each_entity_with_its_observed_motion():
     earlier[..., :2] -= motion
     # The segmenter's entities: associated by centroid in any order, gated.
     shuffled = ents(earlier[:, [2, 0, 1]])
-    v = model.observe_velocity(ents(boxes), shuffled).velocity
+    v = observe_velocity(ents(boxes), shuffled, model.cfg.velocity_gate).velocity
     assert torch.allclose(v[0, :2], motion[0, :2], atol=1e-6) and torch.equal(v[0, 2], torch.zeros(2))
     # The oracle's: the same object slot in both frames, whatever the distance.
-    v = model.observe_velocity(ents(boxes), ents(earlier), order=torch.arange(n)[None]).velocity
+    v = observe_velocity(ents(boxes), ents(earlier), model.cfg.velocity_gate, paired=True).velocity
     assert torch.allclose(v, motion, atol=1e-6)
 
 
@@ -180,13 +150,12 @@ def test_context_needs_a_d_that_reads_velocity():
         _cfg("clips.context=2")
 
 
-@pytest.mark.parametrize("floor,matched", [(0.0, [True, True]), (0.9, [True, False])])
-def test_unsure_future_detections_are_no_targets(floor, matched):
-    from opa.model.opa import Entities
+def test_future_detections_are_associated_with_the_predicted_entities():
+    from opa.model.entities import Entities
+    from opa.model.targets import associated
     from opa.segmenter.model import Detections
 
-    model = OPA(_cfg("model.association=hungarian", "model.gate=0.1", f"model.target_min_score={floor}").model,
-                load_init=False)
+    model = OPA(_cfg("model.association=hungarian", "model.gate=0.1").model, load_init=False)
     s = model.image_size
     pred = Entities(torch.tensor([[[0.2, 0.2, 0.1, 0.1], [0.8, 0.8, 0.1, 0.1]]]), torch.zeros(1, 2, 256, 14, 14),
                     torch.zeros(1, 2, 14, 14), torch.ones(1, 2, dtype=torch.bool), torch.ones(1, 2))
@@ -194,8 +163,8 @@ def test_unsure_future_detections_are_no_targets(floor, matched):
     boxes = torch.cat([centres - 0.05 * s, centres + 0.05 * s], 1)
     dets = [Detections(boxes=boxes, scores=torch.tensor([0.95, 0.5]), masks=torch.ones(2, 28, 28),
                        features=torch.ones(2, 256, 14, 14))]
-    tgt = model._future_targets(dets, pred)
-    assert tgt["matched"][0].tolist() == matched
+    tgt = associated(dets, pred, model.cfg)
+    assert tgt["matched"][0].tolist() == [True, True]
     assert torch.allclose(tgt["boxes"][0, 0, :2], torch.tensor([0.22, 0.2]), atol=1e-5)
 
 
@@ -215,8 +184,8 @@ def test_tracked_targets_follow_the_objects_whatever_d_predicts(targets, monkeyp
                            count=torch.full((1, t), 2))
     real = model.dynamics.forward
 
-    def pushed(boxes, feats, masks, valid, velocity=None, scores=None, step=1):
-        b, f, m = real(boxes, feats, masks, valid, velocity, scores, step)
+    def pushed(boxes, feats, masks, valid, velocity=None):
+        b, f, m = real(boxes, feats, masks, valid, velocity)
         return b + torch.tensor([0.2, 0.0, 0.0, 0.0]), f, m  # every box 0.2 of the image to the right
 
     monkeypatch.setattr(model.dynamics, "forward", pushed)
@@ -258,7 +227,8 @@ def test_extrapolated_targets_keep_a_falling_block_that_passes_a_resting_one(tar
 
 
 def test_an_l1_box_term_holds_a_block_that_falls_in_fewer_than_half_of_the_cases():
-    from opa.model.opa import Entities, _consistency
+    from opa.model.entities import Entities
+    from opa.model.losses import consistency
 
     # Three clips alike at the input frame: the block falls 0.09 in one of them, stays in two.
     start = torch.tensor([0.5, 0.4, 0.1, 0.1]).expand(3, 1, 4)
@@ -272,7 +242,7 @@ def test_an_l1_box_term_holds_a_block_that_falls_in_fewer_than_half_of_the_cases
         b[..., 1] += dy
         ent = Entities(b, torch.zeros(3, 1, 1, 14, 14), torch.zeros(3, 1, 14, 14), torch.ones(3, 1, dtype=torch.bool),
                        torch.ones(3, 1))
-        return float(_consistency(ent, tgt, box_loss)[0])
+        return float(consistency(ent, tgt, box_loss)[0])
 
     # The squared error's best single guess is the mean (0.03: a block part way down, in no clip's future);
     # the absolute error's is the median: a block that falls in fewer than half of the cases is held.

@@ -42,8 +42,8 @@ def test_warp_scales_about_the_box_and_has_box_gradient():
     assert dst.grad.abs().sum() > 0
 
 
-@pytest.mark.parametrize("fill", ["psi", "inpaint", "inpaint+psi"])
-@pytest.mark.parametrize("edges", ["none", "guided", "footprint", "guided+footprint"])
+@pytest.mark.parametrize("fill", ["psi", "inpaint"])
+@pytest.mark.parametrize("edges", ["none", "guided"])
 def test_an_untrained_warping_g_with_the_boxes_held_returns_the_input_frame_exactly(fill, edges):
     g = Generator(GeneratorConfig(feature_channels=8, appearance="warp", fill=fill, mask_edges=edges))
     torch.manual_seed(0)
@@ -90,34 +90,17 @@ def test_an_object_moved_by_whole_pixels_arrives_intact_and_inpainting_fills_whe
     assert torch.equal(pred[:, :, 26:], image[0, :, :, 26:])
 
 
-def test_a_footprint_mask_leaves_no_ghost_of_the_old_edge():
-    image, box, _ = _square_scene()
-    soft = torch.zeros(1, 1, 14, 14)
-    soft[..., 1:13, 1:13] = 0.3  # the soft rim a 14 px patch mask has
-    soft[..., 2:12, 2:12] = 1.0
-    moved = box.clone()
-    moved[..., 1] += 12 / 32  # clear of where it was
-    red = {}
-    for edges in ("none", "footprint"):
-        g = Generator(GeneratorConfig(feature_channels=8, appearance="warp", fill="inpaint", refine=False,
-                                      mask_edges=edges))
-        out = g(image, box, soft, moved, torch.randn(1, 1, 8, 14, 14), soft, torch.tensor([[True]]))
-        red[edges] = out["I_hat"][0, 0, 6:18, 6:18].max()  # where the square was
-    assert red["none"] > 0.3 and red["footprint"] < 0.15
-
-
 def test_psi_fill_against_inpainting_on_the_same_hole():
     image, box, mask = _square_scene()
     moved = box.clone()
     moved[..., 1] += 8 / 32
     feats = torch.randn(1, 1, 8, 14, 14)
     outs = {}
-    for fill in ("psi", "inpaint", "inpaint+psi"):
+    for fill in ("psi", "inpaint"):
         torch.manual_seed(0)
         g = Generator(GeneratorConfig(feature_channels=8, appearance="warp", fill=fill, refine=False))
         outs[fill] = g(image, box, mask, moved, feats, mask, torch.tensor([[True]]))["I_hat"]
-    # An untrained Psi paints its own guess; inpaint+psi starts as the inpainting.
-    assert torch.equal(outs["inpaint+psi"], outs["inpaint"])
+    # An untrained Psi paints its own guess.
     assert not torch.allclose(outs["psi"], outs["inpaint"], atol=0.05)
 
 
@@ -139,7 +122,7 @@ def test_an_untrained_warping_oracle_with_d_s_boxes_held_predicts_copy_last():
 
     cfg = ModelConfig(segmenter=SegmenterConfig(backbone="resnet18", init="none", image_size=32),
                       dynamics=DynamicsConfig(feature_channels=256), entities=2, copy_from="input",
-                      generator=GeneratorConfig(appearance="warp", fill="inpaint+psi"))
+                      generator=GeneratorConfig(appearance="warp", fill="inpaint"))
     model = OPA(cfg, oracle=True, load_init=False).eval()
     model.dynamics.hold_boxes = True
     image, _, _ = _square_scene()
@@ -156,7 +139,7 @@ def test_an_untrained_warping_oracle_with_d_s_boxes_held_predicts_copy_last():
 def test_masks_at_28_px_follow_an_outline_that_14_px_blur():
     """generator.mask_size 28: the segmenter's own masks pasted into a 56 px box keep a 2 px notch that
     the 14 px patch mask smears."""
-    from opa.model.opa import select_entities
+    from opa.model.entities import select_entities
     from opa.segmenter.model import Detections
 
     fine = torch.ones(1, 28, 28)

@@ -11,6 +11,7 @@ import torch
 from opa import config as config_lib
 from opa.model import movers
 from opa.motion.flow import flow_fn
+from opa.model.entities import measured
 from opa.model.opa import OPA
 from opa.segmenter.model import Detections
 from opa.training.train import TrainConfig
@@ -88,16 +89,27 @@ def test_with_movers_an_untrained_opa_predicts_the_square_its_segmenter_misses_f
     plain, with_movers = _model(), _model("model.movers=true")
     with torch.no_grad():
         # An untrained segmenter scores nothing at 0.99: without movers there is no entity at all.
-        assert not plain.encode(image, before=before)[0].valid.any()
-        state, _ = with_movers.encode(image, before=before)
+        assert not plain.source.encode(image, before=before)[0].valid.any()
+        state, _ = with_movers.source.encode(image, before=before)
         assert state.valid.sum() == 1
         i = int(torch.nonzero(state.valid[0])[0])
         x0, y0, x1, y1 = (np.array(SQUARE) + np.array(SHIFT * 2))
         box = state.boxes[0, i] * SIZE
         assert torch.allclose(box, torch.tensor([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0]).float(), atol=1.5)
-        start = with_movers._measured(state)  # what rollout starts the entities with
+        start = measured(state)  # what rollout starts the entities with
         assert torch.allclose(start.velocity[0, i] * SIZE, torch.tensor(SHIFT).float(), atol=0.75)
         # The rollout carries it as an entity (boxes, masks, drawn by G); without movers nothing is.
         out = with_movers.rollout(image, 1, history=before[:, None])[0]
         assert out["valid"][0, i]
         assert not plain.rollout(image, 1, history=before[:, None])[0]["valid"].any()
+
+
+def test_the_model_boxes_a_mask_as_the_store_does():
+    from opa.data.store import mask_box as store_box
+    from opa.model.boxes import mask_box
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        mask = rng.random((40, 50)) > 0.97
+        mask[rng.integers(0, 40), rng.integers(0, 50)] = True
+        assert mask_box(mask) == store_box(mask)  # x1, y1 exclusive in both

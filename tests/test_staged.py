@@ -89,15 +89,15 @@ def test_with_movers_the_cache_holds_what_the_live_model_finds_by_motion(tiny_la
     with torch.no_grad():
         want = model.rollout(live["frames"][:, 1], 2, history=live["frames"][:, :1])
         got = model.cached_rollout(cached["frames"][:, 1], objects, 2, context=2)
-        state, _, _ = model._cached_entities(objects, 2)
+        state = model.source.observe_cached(objects, 2, None).state
     assert state.seen is not None and state.seen[state.valid].abs().sum() > 0
     for w, g in zip(want, got):
         assert torch.equal(w["valid"], g["valid"])
         assert torch.allclose(w["boxes"], g["boxes"], atol=1e-4)
     # One context frame: what the cache found by motion in the input frame is no entity (a rollout has no
     # frame before it to find it in).
-    one = model._cached_entities(objects.since(1), 1)[0]
-    alone = model._entities_of([movers.without_movers(d) for d in objects.since(1).detections(0)])
+    one = model.source.observe_cached(objects.since(1), 1, None).state
+    alone = model.source.entities_of([movers.without_movers(d) for d in objects.since(1).detections(0)])
     assert torch.equal(one.boxes, alone.boxes) and torch.equal(one.valid, alone.valid)
 
 
@@ -406,27 +406,6 @@ def test_two_context_frames_train_and_evaluate(tiny_labels, segmenter_run, tmp_p
     assert not torch.allclose(seen[1]["boxes"], blind[1]["boxes"])
 
 
-def test_fit_motion_is_fitted_at_validation_saved_said_and_reported(tiny_labels, segmenter_run, tmp_path):
-    from opa.evaluation.loop import EvalConfig
-    from opa.evaluation.run import evaluate_run
-
-    cfg = _cfg("model.fit_motion=true", "model.copy_from=input", "staged.epoch_steps=2", "max_steps=3",
-               "log_images=0")
-    messages: list[str] = []
-    train(tiny_labels, tmp_path / "run", cfg, segmenter=segmenter_run, log=messages.append)
-    said = [m for m in messages if m.startswith("model.fit_motion: each step's motion scaled by")]
-    assert said  # the first validation's scales are said, and each change after
-    model = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.ckpt")
-    scales = model.motion_scales(2)
-    assert len(scales) == 2 and set(scales) <= set(cfg.model.motion_grid)
-    assert said[-1].split("scaled by ")[1].startswith(", ".join(f"{x:g}" for x in scales))
-    clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
-    run = evaluate_run(tiny_labels, tmp_path / "run", ["copy-last"], tmp_path / "eval",
-                       EvalConfig(clips=clips, split="train", samples=0, lpips=False), log=QUIET)
-    assert run["report"]["models"]["opa"]["motion_scales"] == scales
-    assert "model.fit_motion" in (tmp_path / "eval" / "metrics.md").read_text()
-
-
 def test_a_dynamics_stage_that_needs_no_features_reads_none_and_loses_nothing(tiny_labels, segmenter_run, tmp_path):
     """D reading masks alone and carrying the features: its dynamics-stage batches leave the features out (a
     tenth of the bytes), with the same losses to the last digit."""
@@ -444,37 +423,9 @@ def test_a_dynamics_stage_that_needs_no_features_reads_none_and_loses_nothing(ti
         assert torch.equal(want[k], got[k]), k
 
 
-def test_mirrored_cached_clips_carry_their_objects_along_and_repeat(tiny_labels, segmenter_run, tmp_path):
-    """staged.flip: a mirrored clip is a consistent clip (each object's mask, pasted at its box, lands where the
-    mirrored frame has it), padding stays padding, and which clips are mirrored repeats with the seed."""
-    from opa.model.boxes import paste, xyxy_to_cxcywh
-
+def test_motion_starts_read_the_cache_random_starts_read(tiny_labels, segmenter_run):
+    """Motion starts read the frames random ones do: the same cache key, whatever the floor."""
     model = _model(segmenter_run, True, "model.generator.mask_size=28")
     clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
-    folder = build_cache(model, tiny_labels, tmp_path, CacheConfig(every=1, batch_size=3), log=QUIET)
-    plain, mirrored = CachedClips(folder, "train", clips), CachedClips(folder, "train", clips, flip=1.0)
-    a, b = plain[0], mirrored[0]
-    assert torch.equal(b["frames"], a["frames"].flip(-1))
-    used = torch.arange(a["boxes"].shape[1])[None, :] < a["count"][:, None]
-    assert used.any() and not used.all()  # objects and padding rows both present
-    assert torch.equal(b["boxes"][~used], a["boxes"][~used])
-    assert torch.equal(b["feats"], a["feats"].flip(-1))
-    assert torch.equal(b["count"], a["count"]) and torch.equal(b["scores"], a["scores"])
-
-    def drawn(item: dict) -> torch.Tensor:
-        boxes = xyxy_to_cxcywh(item["boxes"][used], 64)
-        return paste(item["masks"][used][:, None].float(), boxes, (64, 64))
-
-    assert (drawn(b) - drawn(a).flip(-1)).abs().max() < 1e-4
-    # Half the clips mirrored: both kinds over a few epochs, the same ones again for the same seed.
-    def picks(seed: int) -> list[bool]:
-        half = CachedClips(folder, "train", clips, seed=seed, flip=0.5)
-        out = []
-        for epoch in range(4):
-            half.set_epoch(epoch)
-            out += [not torch.equal(half[i]["frames"], plain[i]["frames"]) for i in range(len(half))]
-        return out
-    assert picks(3) == picks(3) and 0 < sum(picks(3)) < len(picks(3))
-    # Motion starts read the frames random ones do: the same cache, whatever the floor.
     key = lambda c: cache_mod.cache_key(model, tiny_labels / "manifest.json", CacheConfig(every=1), {"train": [c]})
     assert key(replace(clips, starts="motion", motion_floor=0.5)) == key(replace(clips, starts="random"))

@@ -199,7 +199,7 @@ def test_a_frozen_segmenter_stays_as_it_was_through_joint_steps_batchnorm_includ
                           dynamics=DynamicsConfig(feature_channels=256), entities=2, freeze_segmenter=frozen)
         model = OPA(cfg, load_init=False).train()  # Lightning trains in train mode
         before = tensors(model)
-        _, seg = model.encode(images, targets)
+        _, seg = model.source.encode(images, targets)
         # The oracle's patches: RoIAlign of the segmenter's features at the true boxes.
         gt = {"boxes": box.expand(2, 1, 1, 4), "masks": mask.float().expand(2, 1, 1, 64, 64),
               "visible": torch.ones(2, 1, 1, dtype=torch.bool), "valid": torch.ones(2, 1, dtype=torch.bool)}
@@ -209,3 +209,26 @@ def test_a_frozen_segmenter_stays_as_it_was_through_joint_steps_batchnorm_includ
         assert model.segmenter.training != frozen
     assert any("running_mean" in k for k in changed[False])  # a train-mode pass moves BatchNorm's statistics
     assert changed[True] == []
+
+
+# Options tried, measured and not adopted (docs/results.md), removed with their code: naming one is an error.
+REMOVED = ["model.loss.ssim=0.1", "model.loss.seg_frames=all", "model.dynamics.step_input=3",
+           "model.dynamics.context=masks", "model.dynamics.context_scale=2.5", "model.dynamics.context_latent=16",
+           "model.fit_motion=true", "model.motion_grid=[0.0,1.0]", "model.target_min_score=0.5", "staged.flip=0.5",
+           "model.generator.pixel_size=56", "model.generator.footprint_grow=1",
+           "model.generator.inpaint_method=ns"]
+REMOVED_VALUES = ["model.dynamics.interaction=mean", "model.dynamics.interaction=graph",
+                  "model.generator.appearance=features+pixels", "model.generator.mask_edges=footprint",
+                  "model.generator.mask_edges=guided+footprint", "model.generator.fill=inpaint+psi"]
+
+
+@pytest.mark.parametrize("override", REMOVED + REMOVED_VALUES)
+def test_a_removed_option_is_refused_by_name(override):
+    key, value = override.split("=", 1)
+    with pytest.raises(config_lib.ConfigError) as err:
+        config_lib.load(TrainConfig, None, [override])
+    said = str(err.value)
+    if override in REMOVED:
+        assert "unknown key" in said and key in said
+    else:
+        assert key in said and repr(value) in said

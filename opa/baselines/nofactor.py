@@ -33,7 +33,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from opa.config import option
-from opa.data.clips import gt_since, largest_visible
+from opa.data.clips import gt_since
+from opa.model.entities import largest_visible
 from opa.model.dynamics import xyxy_to_cxcywh
 
 

@@ -207,21 +207,6 @@ class ClipDataset(Dataset):
         return item
 
 
-def largest_visible(gt: dict[str, torch.Tensor], t: int, n: int) -> torch.Tensor:
-    """(B, n) indices of clip frame ``t``'s visible ground-truth objects, largest box first; -1 pads.
-
-    How the annotated baselines choose a fixed number of objects from a batch's ``gt``.
-    """
-    boxes = gt["boxes"][:, t].float()
-    vis = gt["visible"][:, t] & gt["valid"]
-    area = ((boxes[..., 2] - boxes[..., 0]) * (boxes[..., 3] - boxes[..., 1])).masked_fill(~vis, -1.0)
-    top = torch.argsort(area, dim=1, descending=True)[:, :n]
-    order = torch.where(torch.gather(vis, 1, top), top, torch.full_like(top, -1))
-    if order.shape[1] < n:
-        order = torch.cat([order, order.new_full((order.shape[0], n - order.shape[1]), -1)], 1)
-    return order
-
-
 def gt_since(gt: dict[str, torch.Tensor] | None, t: int) -> dict[str, torch.Tensor] | None:
     """A batch's ground truth from clip frame ``t`` on (frame t becomes frame 0): what a model that reads
     one input frame sees of a clip with ``t`` earlier context frames."""

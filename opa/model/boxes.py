@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torchvision.ops import roi_align
@@ -29,6 +31,12 @@ def cxcywh_to_xyxy(boxes: torch.Tensor, size: int | float) -> torch.Tensor:
     """Normalised ``(cx, cy, w, h)`` to pixel ``(x0, y0, x1, y1)``."""
     cx, cy, w, h = boxes.unbind(-1)
     return torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], -1) * size
+
+
+def mask_box(mask: np.ndarray) -> list[int]:
+    """Tight pixel box ``[x0, y0, x1, y1]`` (x1, y1 exclusive) of a non-empty binary mask (H, W)."""
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, dtype=np.uint8))
+    return [x, y, x + w, y + h]
 
 
 def on_rows(fn: Callable[..., torch.Tensor], rows: torch.Tensor, *xs: torch.Tensor) -> torch.Tensor:

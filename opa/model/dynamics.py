@@ -6,18 +6,13 @@ Each entity's box x and patch p = (f, m) (RoIAlign features, 256 x 14 x 14,
 and mask, 1 x 14 x 14) are encoded to a latent; a fully connected network
 maps it to the next latent; decoders give the next box and a residual update
 of the patch. Entities are independent (as the authors', ``interaction: none``),
-or see each other: ``mean`` feeds each entity the mean latent of the others;
-``attention`` and ``graph`` pass messages between entities over
+or see each other: ``attention`` passes messages between entities over
 ``interaction_layers`` layers, each message computed from both entities' states
-and their relative geometry (centre offset, sizes; CVP's graph over entities,
-SlotFormer's attention over slots), so a block can see what it rests on and
-what rests on it. With ``velocity`` the state also carries each entity's last
-centre motion (x^t - x^{t-1}, zero at the input frame), a second-order D; with
-``inertia`` D's box output is a change of that motion rather than of the position.
-With ``context: masks`` D also reads what surrounds each entity (:func:`surroundings`):
-the other entity slots' masks (the top N detections, unsure ones too), each weighted by its score, in a box ``context_scale``
-times the entity's, so a block sees what it rests on even where that support is no
-entity (an unsure detection) -- from shapes alone, never from texture or light.
+and their relative geometry (centre offset, sizes; SlotFormer's attention over
+slots), so a block can see what it rests on and what rests on it. With
+``velocity`` the state also carries each entity's last centre motion
+(x^t - x^{t-1}, zero at the input frame), a second-order D; with ``inertia``
+D's box output is a change of that motion rather than of the position.
 
 Boxes are ``(cx, cy, w, h)`` normalised by the image size, so one model
 serves any resolution.
@@ -30,7 +25,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from opa.model.boxes import crop, on_rows, paste
+from opa.model.boxes import on_rows
 from opa.model.boxes import cxcywh_to_xyxy, xyxy_to_cxcywh  # noqa: F401  (re-exported: D's callers convert with them)
 from opa.config import option
 
@@ -48,11 +43,10 @@ class DynamicsConfig:
         "one back from them (0: none, the authors'): the 3 x 3 convolutions on 257 channels are most of D's cost, "
         "which bounds the dynamics stage's steps on a CPU (bench/train_step.py)")
     resize: bool = option(False, "let box width/height change (the authors kept them fixed)")
-    interaction: Literal["none", "mean", "attention", "graph"] = option(
-        "none", "none: entities independent (the paper); mean: add the others' mean latent; attention: "
-        "multi-head attention between entities whose keys and values see the pair's relative geometry; graph: "
-        "an MLP message per pair of entities, averaged (CVP)")
-    interaction_layers: int = option(2, "attention / graph: message-passing layers")
+    interaction: Literal["none", "attention"] = option(
+        "none", "none: entities independent (the paper); attention: multi-head attention between entities whose "
+        "keys and values see the pair's relative geometry")
+    interaction_layers: int = option(2, "attention: message-passing layers")
     heads: int = option(4, "attention: heads (hidden must divide by it)")
     inputs: Literal["features+mask", "mask"] = option(
         "features+mask", "what D's encoder reads of a patch: the RoIAlign features and the mask (the paper), or "
@@ -72,44 +66,11 @@ class DynamicsConfig:
         False, "with velocity: an entity keeps its last centre motion unless D says otherwise (next centre = centre "
         "+ last motion + D's output), so an untrained D extrapolates the observed motion rather than holding "
         "still; the function D can express is the same, only where its training starts differs")
-    context: Literal["none", "masks"] = option(
-        "none", "what D sees around each entity besides the other entities' geometry: none (the paper); masks: "
-        "the masks of the N entity slots (the top N detections, those too unsure to be entities too, each "
-        "weighted by its score) in a box context_scale times the entity's, encoded beside its patch, recomputed at every "
-        "step from the predicted boxes. Look-blind: masks only, no features")
-    context_scale: float = option(2.5, "context: masks: the context box's side over the entity box's")
-    context_latent: int = option(16, "context: masks: the size of the context's code")
-    step_input: int = option(
-        0, "feed D which predicted step it takes, a one-hot of min(k, S) at step k (S this value; 0: off, the "
-        "paper's D, which maps one state to the next the same way at every step). D reads no history, so a block "
-        "in mid-air at step 1 (falling for one step) and at step 3 (for three) look alike to it, though a fall "
-        "from rest moves 1 : 3 : 5; steps past S are taken as step S")
-
-    def __post_init__(self) -> None:
-        if self.step_input < 0:
-            raise ValueError(f"dynamics.step_input is a number of steps (0: off), got {self.step_input}")
 
     @property
     def reads_features(self) -> bool:
         """Whether D reads or changes the patch features at all (not when it reads masks and carries them)."""
         return self.inputs != "mask" or self.features != "carry"
-
-
-def surroundings(boxes: torch.Tensor, masks: torch.Tensor, weights: torch.Tensor, scale: float, patch: int,
-                 canvas: int = 56) -> torch.Tensor:
-    """What lies around each entity: (B, N, 1, P, P), D's ``context: masks`` input.
-
-    Every entity's mask (B, N, P, P) is pasted at its box (B, N, 4, normalised cxcywh) into one
-    ``canvas``-pixel occupancy map of the image, times its weight (B, N; a detection's score,
-    0 for an empty slot); entity i reads the others' sum, clamped to 1, inside its own box
-    enlarged ``scale`` times (RoIAlign). Its own mask is left out, so an entity alone sees zeros.
-    """
-    b, n = boxes.shape[:2]
-    placed = paste(masks.flatten(0, 1)[:, None].float(), boxes.flatten(0, 1), (canvas, canvas))
-    placed = placed.view(b, n, canvas, canvas) * weights.float()[..., None, None]
-    others = (placed.sum(1, keepdim=True) - placed).clamp(0, 1)  # (B, N, C, C)
-    big = torch.cat([boxes[..., :2], boxes[..., 2:] * scale], -1).float()
-    return crop(others.flatten(0, 1)[:, None], big.flatten(0, 1)[:, None], patch).view(b, n, 1, patch, patch)
 
 
 class PatchEncoder(nn.Module):
@@ -168,27 +129,22 @@ def pair_geometry(boxes: torch.Tensor, velocity: torch.Tensor | None = None) -> 
 
 
 class Relational(nn.Module):
-    """Message passing between the entities of an image (the ``attention`` and ``graph`` interactions).
+    """Message passing between the entities of an image (the ``attention`` interaction).
 
     Layer l updates every entity's state h_i from messages of the other valid entities j:
-    attention: h_i += sum_j softmax_j(q_i . k_ij) v_ij with k_ij, v_ij = W [h_j, g_ij];
-    graph: h_i += mean_j MLP([h_i, h_j, g_ij]); each followed by a residual MLP. g_ij is
-    :func:`pair_geometry`. An entity alone in its image gets no message.
+    h_i += sum_j softmax_j(q_i . k_ij) v_ij with k_ij, v_ij = W [h_j, g_ij], followed by a
+    residual MLP. g_ij is :func:`pair_geometry`. An entity alone in its image gets no message.
     """
 
-    def __init__(self, kind: str, width: int, geometry: int, layers: int, heads: int):
+    def __init__(self, width: int, geometry: int, layers: int, heads: int):
         super().__init__()
-        if kind == "attention" and width % heads:
+        if width % heads:
             raise ValueError(f"dynamics.hidden {width} must be a multiple of dynamics.heads {heads}")
-        self.kind, self.heads = kind, heads
+        self.heads = heads
         self.norms = nn.ModuleList(nn.LayerNorm(width) for _ in range(layers))
-        if kind == "attention":
-            self.q = nn.ModuleList(nn.Linear(width, width) for _ in range(layers))
-            self.kv = nn.ModuleList(nn.Linear(width + geometry, 2 * width) for _ in range(layers))
-            self.o = nn.ModuleList(nn.Linear(width, width) for _ in range(layers))
-        else:
-            self.msg = nn.ModuleList(nn.Sequential(nn.Linear(2 * width + geometry, width), nn.ReLU(),
-                                                   nn.Linear(width, width)) for _ in range(layers))
+        self.q = nn.ModuleList(nn.Linear(width, width) for _ in range(layers))
+        self.kv = nn.ModuleList(nn.Linear(width + geometry, 2 * width) for _ in range(layers))
+        self.o = nn.ModuleList(nn.Linear(width, width) for _ in range(layers))
         self.ffn = nn.ModuleList(nn.Sequential(nn.LayerNorm(width), nn.Linear(width, 2 * width), nn.ReLU(),
                                                nn.Linear(2 * width, width)) for _ in range(layers))
 
@@ -201,19 +157,14 @@ class Relational(nn.Module):
         for l, norm in enumerate(self.norms):
             x = norm(h)
             xj = x[:, None].expand(-1, n, -1, -1)  # (B, N_i, N_j, W)
-            if self.kind == "attention":
-                d = w // self.heads
-                q = self.q[l](x).view(b, n, 1, self.heads, d)
-                k, v = self.kv[l](torch.cat([xj, geometry], -1)).view(b, n, n, 2, self.heads, d).unbind(3)
-                logits = (q * k).sum(-1) / d ** 0.5  # (B, N_i, N_j, heads)
-                # A finite fill, then zeroed: a row with no link gets no message and no NaN.
-                logits = logits.masked_fill(~link[..., None], -1e4)
-                att = torch.softmax(logits, 2) * link[..., None]
-                msg = self.o[l]((att[..., None] * v).sum(2).reshape(b, n, w))
-            else:
-                xi = x[:, :, None].expand(-1, -1, n, -1)
-                m = self.msg[l](torch.cat([xi, xj, geometry], -1)) * link[..., None]
-                msg = m.sum(2) / link.sum(-1, keepdim=True).clamp(min=1)
+            d = w // self.heads
+            q = self.q[l](x).view(b, n, 1, self.heads, d)
+            k, v = self.kv[l](torch.cat([xj, geometry], -1)).view(b, n, n, 2, self.heads, d).unbind(3)
+            logits = (q * k).sum(-1) / d ** 0.5  # (B, N_i, N_j, heads)
+            # A finite fill, then zeroed: a row with no link gets no message and no NaN.
+            logits = logits.masked_fill(~link[..., None], -1e4)
+            att = torch.softmax(logits, 2) * link[..., None]
+            msg = self.o[l]((att[..., None] * v).sum(2).reshape(b, n, w))
             h = h + msg * anyone
             h = h + self.ffn[l](h)
         return h
@@ -229,17 +180,13 @@ class Dynamics(nn.Module):
         self.encoder = PatchEncoder(ch if cfg.inputs == "features+mask" else 1, cfg.latent, cfg.width, cfg.reduce)
         if cfg.inertia and not cfg.velocity:
             raise ValueError("dynamics.inertia needs dynamics.velocity: true (it carries the last motion D is fed)")
-        if cfg.context not in ("none", "masks"):
-            raise ValueError(f"dynamics.context must be none or masks, got {cfg.context!r}")
-        self.context = PatchEncoder(1, cfg.context_latent, 16) if cfg.context == "masks" else None
-        inp = (cfg.latent + 4 + (cfg.latent if cfg.interaction == "mean" else 0) + (2 if cfg.velocity else 0)
-               + (cfg.context_latent if self.context is not None else 0) + cfg.step_input)
+        inp = cfg.latent + 4 + (2 if cfg.velocity else 0)
         layers: list[nn.Module] = [nn.Linear(inp, cfg.hidden), nn.ReLU()]
         for _ in range(cfg.layers):
             layers += [nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU()]
         self.mlp = nn.Sequential(*layers)
-        self.relational = (Relational(cfg.interaction, cfg.hidden, 8 if cfg.velocity else 6, cfg.interaction_layers,
-                                      cfg.heads) if cfg.interaction in ("attention", "graph") else None)
+        self.relational = (Relational(cfg.hidden, 8 if cfg.velocity else 6, cfg.interaction_layers, cfg.heads)
+                           if cfg.interaction == "attention" else None)
         self.to_latent = nn.Linear(cfg.hidden, cfg.latent)
         self.to_box = nn.Linear(cfg.hidden, 4)
         nn.init.zeros_(self.to_box.weight)  # start from "nothing moves"
@@ -253,16 +200,13 @@ class Dynamics(nn.Module):
         self.hold_boxes = False
 
     def forward(self, boxes: torch.Tensor, feats: torch.Tensor, masks: torch.Tensor,
-                valid: torch.Tensor | None = None, velocity: torch.Tensor | None = None,
-                scores: torch.Tensor | None = None, step: int = 1
+                valid: torch.Tensor | None = None, velocity: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One step, the ``step``-th predicted one (1: from the observed frame; read only with ``cfg.step_input``).
+        """One step (Eq. 1).
 
         boxes (B, N, 4) normalised cxcywh; feats (B, N, C, P, P); masks (B, N, P, P) probabilities;
         valid (B, N) bool; velocity (B, N, 2) the centres' last motion (read only with
-        ``cfg.velocity``; None: at rest); scores (B, N) the detections' scores, which weigh each slot in
-        the others' context (read only with ``cfg.context``; None: the valid entities weigh 1, the rest 0).
-        Returns next boxes, features and masks (mask in [0, 1]).
+        ``cfg.velocity``; None: at rest). Returns next boxes, features and masks (mask in [0, 1]).
         """
         b, n = boxes.shape[:2]
         p = self.cfg.patch_size
@@ -278,25 +222,9 @@ class Dynamics(nn.Module):
         v = None
         if self.cfg.velocity:
             v = boxes.new_zeros(b, n, 2) if velocity is None else velocity.to(boxes.dtype)
-        if self.cfg.interaction == "mean":
-            w = alive.float()
-            total = (z * w[..., None]).sum(1, keepdim=True)
-            others = (total - z * w[..., None]) / (w.sum(1, keepdim=True)[..., None] - w[..., None]).clamp(min=1)
-            inputs.append(others)
         if v is not None:
             # x10: a step's motion is ~0.01-0.05 of the image, the other inputs are ~0.1-1.
             inputs.append(10 * v)
-        if self.context is not None:
-            weights = alive.float() if scores is None else scores
-            # An observation, not a path for gradients: D's error is not blamed on where the others were drawn.
-            ctx = surroundings(boxes.detach(), masks.detach(), weights.detach(), self.cfg.context_scale, p)
-            inputs.append(self.context(ctx.flatten(0, 1).to(z.dtype)).view(b, n, -1))
-        if self.cfg.step_input:
-            if step < 1:
-                raise ValueError(f"Dynamics: predicted steps count from 1, got step {step}")
-            onehot = boxes.new_zeros(b, n, self.cfg.step_input)
-            onehot[..., min(step, self.cfg.step_input) - 1] = 1
-            inputs.append(onehot)
         h = self.mlp(torch.cat(inputs, -1))
         if self.relational is not None:
             h = self.relational(h, pair_geometry(boxes, v).to(h.dtype), alive)

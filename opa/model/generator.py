@@ -18,8 +18,8 @@ The paper's G resamples an object twice (features cropped into a patch, the patc
 pasted at the predicted box) and fills what objects uncover with Psi once Psi has
 learnt to. ``appearance: warp`` draws each object and its mask straight from I^t by
 one warp from its box to the predicted one (F's correction added), ``mask_edges:
-guided`` sharpens the masks on I^t's own edges first, and ``fill`` picks Psi,
-OpenCV's inpainting, or Psi as a residual on the inpainting for M_synth.
+guided`` sharpens the masks on I^t's own edges first, and ``fill`` picks Psi or
+OpenCV's inpainting for M_synth.
 """
 from __future__ import annotations
 
@@ -41,9 +41,8 @@ class GeneratorConfig:
     hourglass_features: int = option(32, "features of the hourglass networks Psi and the refiner")
     hourglass_depth: int = option(2, "down/up-sampling levels of each hourglass")
     refine: bool = option(True, "refine I_un with a second hourglass (the paper); off: I_hat = I_un")
-    appearance: Literal["features", "features+pixels", "warp"] = option(
-        "features", "what F decodes: the patch features (the paper), or the features beside the input frame's "
-        "pixels under the entity's box, as a residual on them (G then starts as copy-last); warp: the object "
+    appearance: Literal["features", "warp"] = option(
+        "features", "what F decodes: the patch features (the paper); warp: the object "
         "and its mask are drawn straight from the frame G copies from by one resampling from the entity's box "
         "there to its predicted box (boxes.warp: exact for a box that stays or moves whole pixels), F's "
         "correction added on top, and the frame composed as a residual on that frame (an untrained G with the "
@@ -51,28 +50,20 @@ class GeneratorConfig:
     correct: bool = option(
         True, "warp: F adds a learnt correction to each warped object (lighting, a turning face); false: the "
         "object is the warped input alone, so G has nothing trained to blur it with where the motion is unsure")
-    pixel_size: int = option(
-        0, "features+pixels: the resolution of the pixel crop F corrects and G pastes; 0 = the patch size (14). "
-        "A 14 px patch pasted into a 50 px box is a blur before anything moves: 56 keeps the object's detail")
-    mask_edges: Literal["none", "guided", "footprint", "guided+footprint"] = option(
+    mask_edges: Literal["none", "guided"] = option(
         "none", "warp: what is done to the input masks (the 14 px patch masks pasted at their boxes, soft over "
         "2-4 px) before they move. guided: sharpened on the frame's own edges by a guided filter (He et al. "
-        "2010), so a pasted edge follows the object's outline; footprint: made binary (> 0.5) and grown by "
-        "footprint_grow px, so an object takes its anti-aliased edge along and the hole it leaves is whole (a "
-        "soft mask leaves part of the old edge behind, a ghost outline); guided+footprint: both, in that order")
+        "2010), so a pasted edge follows the object's outline")
     mask_size: int = option(
         14, "the resolution of the input-frame masks G pastes at their boxes (M_seg, Eq. 4) and, with warp, moves: "
         "14 = D's patch masks (the authors'); 28 = Mask R-CNN's own 28 x 28 masks, so a pasted edge follows the "
         "object's outline in a 50 px box rather than a 14 px blur of it (D still reads 14)")
-    footprint_grow: int = option(1, "mask_edges footprint: pixels the binary mask grows by")
     guided_radius: int = option(2, "mask_edges guided: the filter's window radius in pixels")
     guided_eps: float = option(1e-3, "mask_edges guided: its regulariser (intensity variance below it is smoothed)")
-    fill: Literal["psi", "inpaint", "inpaint+psi"] = option(
+    fill: Literal["psi", "inpaint"] = option(
         "psi", "what fills the pixels objects uncover (M_synth, Eq. 9): Psi, the hourglass on I_obj and I_back "
-        "(the paper); inpaint: OpenCV's inpainting of the frame with the objects' footprints removed (no "
-        "weights, so right from the first step); inpaint+psi: Psi as a residual on that inpainting")
-    inpaint_method: Literal["telea", "ns"] = option("telea", "cv2.inpaint's method: Telea's fast marching, or "
-                                                   "Navier-Stokes")
+        "(the paper); inpaint: OpenCV's inpainting (Telea's) of the frame with the objects' footprints removed "
+        "(no weights, so right from the first step)")
     inpaint_radius: int = option(3, "cv2.inpaint's neighbourhood radius in pixels")
     refine_background: bool = option(
         True, "the refinement network may change every pixel (the paper); false: it only changes pixels that "
@@ -82,9 +73,8 @@ class GeneratorConfig:
 class FeatureToPixels(nn.Module):
     """F: patch features -> RGB patch (conv 3x3 256 -> 64 -> 16 -> 3, sigmoid; the authors').
 
-    With ``pixels`` (the input frame's RGB under the box, same patch size) F also
-    sees them and predicts a correction in logit space, zero at start, so an
-    untrained F reproduces the object as it was.
+    With ``pixel_channels`` (the ``warp`` appearance) F also reads the input frame's pixels under the
+    box and gives a correction to them, zero at start, so an untrained F reproduces the object as it was.
     """
 
     def __init__(self, in_ch: int, pixel_channels: int = 0):
@@ -104,16 +94,9 @@ class FeatureToPixels(nn.Module):
         zero at start (the ``warp`` appearance adds it to the warped object)."""
         return self.net(torch.cat([f, pixels], 1))
 
-    def forward(self, f: torch.Tensor, pixels: torch.Tensor | None = None) -> torch.Tensor:
-        """RGB patches from features (M, C, P, P); with pixels (M, 3, Q, Q), Q >= P, at Q x Q."""
-        if not self.uses_pixels:
-            return torch.sigmoid(self.net(f))
-        p = f.shape[-1]
-        small = pixels if pixels.shape[-1] == p else F.interpolate(pixels, size=(p, p), mode="area")
-        correction = self.correction(f, small)
-        if pixels.shape[-1] != p:
-            correction = F.interpolate(correction, size=pixels.shape[-2:], mode="bilinear", align_corners=False)
-        return torch.sigmoid(torch.logit(pixels.clamp(1e-3, 1 - 1e-3)) + correction)
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
+        """RGB patches from features (M, C, P, P)."""
+        return torch.sigmoid(self.net(f))
 
 
 class Hourglass(nn.Module):
@@ -156,15 +139,15 @@ def guided_filter(guide: torch.Tensor, src: torch.Tensor, radius: int, eps: floa
     return (box(a) * guide + box(b)).clamp(0, 1)
 
 
-def inpaint(image: torch.Tensor, hole: torch.Tensor, radius: int, method: str) -> torch.Tensor:
-    """``image`` (B, 3, H, W) with the pixels where ``hole`` (B, H, W) is true filled by cv2.inpaint.
+def inpaint(image: torch.Tensor, hole: torch.Tensor, radius: int) -> torch.Tensor:
+    """``image`` (B, 3, H, W) with the pixels where ``hole`` (B, H, W) is true filled by cv2.inpaint (Telea's).
 
     No gradient (OpenCV works on 8-bit copies); what is not a hole comes back as it was in 8 bits,
     which is why callers take only the holes from it.
     """
     import cv2
 
-    flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
+    flag = cv2.INPAINT_TELEA
     rgb = (image.detach().float().clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
     masks = hole.detach().cpu().numpy().astype(np.uint8)
     out = [cv2.inpaint(np.ascontiguousarray(x), m, radius, flag) if m.any() else x for x, m in zip(rgb, masks)]
@@ -185,14 +168,7 @@ class Generator(nn.Module):
         self.cfg = cfg
         self.warps = cfg.appearance == "warp"
         self.to_pixels = FeatureToPixels(cfg.feature_channels, 0 if cfg.appearance == "features" else 3)
-        self.psi: Hourglass | None = None
-        if cfg.fill != "inpaint":
-            self.psi = Hourglass(9 if cfg.fill == "inpaint+psi" else 6, 3, cfg.hourglass_features,
-                                 cfg.hourglass_depth)
-        if cfg.fill == "inpaint+psi":
-            # A residual on the inpainting, zero at start: Psi learns what inpainting gets wrong.
-            nn.init.zeros_(self.psi.out.weight)
-            nn.init.zeros_(self.psi.out.bias)
+        self.psi = Hourglass(6, 3, cfg.hourglass_features, cfg.hourglass_depth) if cfg.fill == "psi" else None
         self.refiner = Hourglass(3, 3, cfg.hourglass_features, cfg.hourglass_depth) if cfg.refine else None
         if self.refiner is not None:
             # Start as the identity (I_hat = I_un): refinement learns edges, not dynamics.
@@ -201,19 +177,17 @@ class Generator(nn.Module):
 
     def fill(self, image: torch.Tensor, i_obj: torch.Tensor, i_back: torch.Tensor, footprint: torch.Tensor,
              base: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """What M_synth takes (Eq. 9): Psi(I_obj, I_back), the inpainting of ``image`` where the objects
-        were (``footprint`` (B, 1, H, W), their summed masks there), or Psi as a residual on it; and that
-        inpainting (None for psi), which ``base`` hands in when it is already known."""
-        if self.cfg.fill == "psi":
+        """What M_synth takes (Eq. 9): Psi(I_obj, I_back) or the inpainting of ``image`` where the objects
+        were (``footprint`` (B, 1, H, W), their summed masks there); and that inpainting (None for psi),
+        which ``base`` hands in when it is already known."""
+        if self.psi is not None:
             return torch.sigmoid(self.psi(torch.cat([i_obj, i_back], 1))), None
         if base is None:
             # The footprints of every entity, a pixel wider than their soft edges, so the inpainting reads only
             # pixels no object covers: filling from the object that left would paint it back as a smear.
             hole = F.max_pool2d((footprint > 0.05).float(), 3, stride=1, padding=1)[:, 0] > 0
-            base = inpaint(image, hole, self.cfg.inpaint_radius, self.cfg.inpaint_method)
-        if self.psi is None:
-            return base, base
-        return (base + self.psi(torch.cat([i_obj, i_back, base], 1))).clamp(0, 1), base
+            base = inpaint(image, hole, self.cfg.inpaint_radius)
+        return base, base
 
     def _input_masks(self, image: torch.Tensor, seg_boxes: torch.Tensor, seg_masks: torch.Tensor, v: torch.Tensor
                      ) -> torch.Tensor:
@@ -224,12 +198,9 @@ class Generator(nn.Module):
         m_seg = paste(seg_masks.flatten(0, 1)[:, None], seg_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
         if not self.warps:
             return m_seg
-        if self.cfg.mask_edges.startswith("guided"):
+        if self.cfg.mask_edges == "guided":
             gray = image.float().mean(1, keepdim=True)
             m_seg = guided_filter(gray, m_seg[:, :, 0], self.cfg.guided_radius, self.cfg.guided_eps)[:, :, None] * v
-        if self.cfg.mask_edges.endswith("footprint"):
-            k = 2 * self.cfg.footprint_grow + 1
-            m_seg = F.max_pool2d((m_seg[:, :, 0] > 0.5).float(), k, stride=1, padding=k // 2)[:, :, None] * v
         return m_seg
 
     def forward(self, image: torch.Tensor, seg_boxes: torch.Tensor, seg_masks: torch.Tensor,
@@ -282,8 +253,7 @@ class Generator(nn.Module):
             m_dyn = moved[:, :, 3:] * v
         else:
             m_dyn = paste(dyn_masks.flatten(0, 1)[:, None], dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 1, h, w) * v
-            pixels = (crop(image, seg_boxes, self.cfg.pixel_size or p) if self.to_pixels.uses_pixels else None)
-            rgb = self.to_pixels(dyn_feats.flatten(0, 1), pixels)  # F(f_dyn), (B*N, 3, P, P)
+            rgb = self.to_pixels(dyn_feats.flatten(0, 1))  # F(f_dyn), (B*N, 3, P, P)
             obj = paste(rgb, dyn_boxes.flatten(0, 1), (h, w)).view(b, n, 3, h, w)
         weight = _normalise(m_dyn)
         i_obj = (weight * obj).sum(1)  # Eq. 5

@@ -4,7 +4,8 @@ At test time the paper's OPA sees one frame, so what the segmenter misses is los
 context frames (``clips.context: 2``) the frame before the input shows what already moves,
 and on the falling-stack sets that is where copying the input frame errs: 94% of copy-last's
 squared error over the predicted frames 6, 8, 10 lies on the objects that moved between
-frames 2 and 4 (the quickstart's hard-look test split, docs/results.md, eleventh session),
+frames 2 and 4 (the quickstart's hard-look test split; docs/results.md, section "What already moves, found
+by the flow between the context frames"),
 while the segmenter misses about half of the moving objects on a look it never saw.
 
 The rule is the pseudo labels' own (opa.motion.pseudo_labels: flow, threshold, components, movers
@@ -27,7 +28,7 @@ import numpy as np
 import torch
 from torchvision.ops import box_iou
 
-from opa.data.store import mask_box
+from opa.model.boxes import mask_box
 from opa.motion.flow import FlowFn, flow_fn
 from opa.motion.hulls import frame_hulls, object_flow, rasterize_hull
 from opa.motion.pseudo_labels import PseudoLabelConfig
@@ -39,9 +40,10 @@ OVERLAP = 0.3  # box IoU above which a mover is taken to be an object the segmen
 
 # The pseudo labels' rule with a lower threshold and area: here it looks for what already moves between two
 # frames a clip's stride apart, not for clean training masks. On the quickstart's hard-look training split (56
-# videos, frames 2 -> 4, 58 objects moving; docs/results.md, eleventh session) the
-# labels' 1% of the image and 200 px found 24 of them (0.58 of their share of copy-last's error), 0.5% and
-# 100 px 49 (0.73), with 24 regions that are no moving object; 0.35% found 54 with 30 such.
+# videos, frames 2 -> 4, 58 objects moving; docs/results.md, section "What already moves, found by the flow
+# between the context frames") the labels' 1% of the image and 200 px found 24 of them (0.58 of their share of
+# copy-last's error), 0.5% and 100 px 49 (0.73), with 24 regions that are no moving object; 0.35% found 54
+# with 30 such.
 THRESHOLD = 0.005
 MIN_AREA = 100 / 112**2
 

@@ -54,7 +54,8 @@ from opa.data.clips import (ClipConfig, clip_indices, draw_start, gt_at_frames, 
                             valid_starts)
 from opa.model.boxes import cxcywh_to_xyxy
 from opa.io import atomic_write_json, read_json
-from opa.model.opa import OPA, FrameObjects, patch_mask
+from opa.model.entities import FrameObjects, patch_mask
+from opa.model.opa import OPA
 from opa.runtime import bf16_native
 from opa.training.config import CacheConfig
 
@@ -152,7 +153,7 @@ def _objects(model: OPA, images: torch.Tensor, gt: dict[str, torch.Tensor] | Non
         with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=bf16):
             dets = model.segmenter.detect(images)
             if before is not None:
-                dets = model.with_movers(dets, before, images)
+                dets = model.source.with_movers(dets, before, images)
         for d in dets:
             n = min(len(d), slots)
             row = (d.boxes[:n].float().numpy(), d.scores[:n].float().numpy(),
@@ -316,14 +317,12 @@ class CachedClips(Dataset):
     the cached frames; random starts are drawn from (seed, epoch, index) in the same way.
     ``frames=False`` leaves the frames out (the dynamics stage reads only the objects), ``features=False``
     the patch features (a D that reads masks alone and carries the features: they are then (T, D, 0, P, P),
-    and a batch reads a tenth of the bytes). With ``flip`` p, a clip is mirrored left to right with chance p
-    (``staged.flip``), drawn like its start from (seed, epoch, index): frames, masks and features flipped, each
-    object's box x0, x1 -> S - x1, S - x0. ``moving``: for ``starts: motion``, as
+    and a batch reads a tenth of the bytes). ``moving``: for ``starts: motion``, as
     :class:`opa.data.clips.ClipDataset`'s.
     """
 
     def __init__(self, folder: str | Path, split: str, cfg: ClipConfig, seed: int = 0, frames: bool = True,
-                 features: bool = True, flip: float = 0.0, moving: Mapping[str, Mapping[int, float]] | None = None):
+                 features: bool = True, moving: Mapping[str, Mapping[int, float]] | None = None):
         folder = Path(folder)
         index = read_json(folder / "index.json")
         done = len(index["videos"]) if index.get("complete") else index.get("videos_done", 0)
@@ -333,8 +332,7 @@ class CachedClips(Dataset):
         if cfg.stride % every or (cfg.starts == "fixed" and cfg.start % every):
             raise ValueError(f"clips with start {cfg.start} and stride {cfg.stride} need frames the cache "
                              f"skips (it holds every {every}th frame); set staged.cache.every to a divisor")
-        self.cfg, self.seed, self.epoch, self.flip = cfg, seed, 0, flip
-        self.size = int(index["size"])
+        self.cfg, self.seed, self.epoch = cfg, seed, 0
         skipped = {name for name, kept in (("frames", frames), ("feats", features)) if not kept}
         self.arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r") for name in _ARRAYS + _OPTIONAL
                        if name not in skipped and (name in _ARRAYS or (folder / f"{name}.npy").is_file())}
@@ -373,24 +371,7 @@ class CachedClips(Dataset):
                 item[name] = a[name]
         if "frames" in a:
             item["frames"] = a["frames"].permute(0, 3, 1, 2).float().div_(255.0)
-        # Drawn per (epoch, index), as the start is: within an epoch a clip is mirrored every time or never.
-        if self.flip and np.random.default_rng([self.seed, self.epoch, i, 1]).random() < self.flip:
-            item = self._mirrored(item)
         return item
-
-    def _mirrored(self, item: dict[str, Any]) -> dict[str, Any]:
-        """The clip mirrored left to right; padding rows (past each frame's count) stay as they were."""
-        boxes = item["boxes"].clone()
-        used = torch.arange(boxes.shape[1])[None, :] < item["count"][:, None]
-        boxes[..., 0] = torch.where(used, self.size - item["boxes"][..., 2], boxes[..., 0])
-        boxes[..., 2] = torch.where(used, self.size - item["boxes"][..., 0], boxes[..., 2])
-        out = {**item, "boxes": boxes, "masks": item["masks"].flip(-1), "feats": item["feats"].flip(-1)}
-        if "motion" in item:
-            out["motion"] = item["motion"] * item["motion"].new_tensor([-1.0, 1.0])
-        if "frames" in item:
-            out["frames"] = item["frames"].flip(-1)
-        return out
-
 
 def find_objects(model: OPA, clips: torch.Tensor) -> FrameObjects:
     """What a cache would hold for clips (B, T, 3, S, S) of the segmenter's detections, without a cache (with

@@ -88,14 +88,6 @@ class StagedConfig:
     epoch_steps: int = option(50, "steps in a stage-1 epoch (validation, checkpoint and learning-rate decay "
                                    "happen once an epoch)")
     batch_size: int | None = option(None, "clips per stage-1 step (unset: batch_size)")
-    flip: float = option(
-        0.0, "the chance that a cached training clip (dynamics stage and stage 1) is mirrored left to right, drawn "
-        "per epoch like its start: its "
-        "frames, boxes, masks and patch features. A stack falls, rests and topples the same in a mirror, so D "
-        "sees twice the motions (its dynamics stage on 56 videos overfits: validation L_con_box rises after "
-        "about 400 steps). The features are the feature maps flipped, not those of the mirrored frame: exact "
-        "for a D that reads masks alone (model.dynamics.inputs: mask). The joint stage reads clips unmirrored. With the "
-        "relational D at 0.5 it kept validation L_con_box lower but OPA no better (docs/results.md, ninth session)")
     cache: CacheConfig = field(default_factory=CacheConfig)
 
     def __post_init__(self) -> None:
@@ -109,8 +101,6 @@ class StagedConfig:
                              f"{self.dynamics_batch_size}, {self.dynamics_horizon}")
         if self.epoch_steps < 1:
             raise ValueError(f"staged.epoch_steps must be positive, got {self.epoch_steps}")
-        if not 0.0 <= self.flip <= 1.0:
-            raise ValueError(f"staged.flip is a probability, in [0, 1], got {self.flip}")
 
 
 METHODS = ("opa", "opa-oracle", "nofactor", "nofactor-gt", "simvp")

@@ -86,7 +86,6 @@ class OPAModule(L.LightningModule):
         self.save_hyperparameters({"config": config_lib.to_dict(cfg)})
         self.model = build_model(cfg, load_init)
         self.image_dir: Path | None = None
-        self._motion_said = False  # model.fit_motion's scales are said at the first validation, then on change
         self.stage = first_stage(cfg)
         self.stage1_epoch: int | None = 0 if self.stage == 1 else None  # the epoch stage 1 began
         self.stage2_epoch: int | None = None if self.stage < 2 else 0  # the epoch stage 2 began
@@ -229,40 +228,20 @@ class OPAModule(L.LightningModule):
         c0 = context - 1
         steps = frames.shape[1] - context
         truth = frames[:, context:]
-        fitting = isinstance(self.model, OPA) and self.model.cfg.fit_motion
         # In float32 as `opa evaluate` runs, whatever the training precision: val/mse picks best.ckpt.
         with torch.autocast(frames.device.type, enabled=False):
             if "feats" in batch:
                 objects = frame_objects(batch)
-
-                def roll(**scale):
-                    return self.model.cached_rollout(frames[:, c0], objects, steps, context, history=frames[:, :c0],
-                                                     **scale)
+                outs = self.model.cached_rollout(frames[:, c0], objects, steps, context, history=frames[:, :c0])
                 # D's boxes against the cached targets, and holding them still: whether D's motion helps.
                 dyn = self.model.dynamics_losses(objects, context, frames)
                 for k in ("L_con_box", "L_con_box_static"):
                     self._val.setdefault(k, []).append(dyn[k].detach().reshape(1))
             elif c0 and getattr(self.model, "takes_history", False):
-                def roll(**scale):
-                    return self.model.rollout(frames[:, c0], steps, batch.get("gt"), history=frames[:, :c0],
-                                              **self._own, **scale)
+                outs = self.model.rollout(frames[:, c0], steps, batch.get("gt"), history=frames[:, :c0], **self._own)
             else:
-                def roll(**scale):
-                    return self.model.rollout(frames[:, c0], steps, gt_since(batch.get("gt"), c0), **self._own,
-                                              **scale)
-            if fitting:
-                # model.fit_motion: every scale of the grid at every step (with copy_from input a step's frame
-                # depends on its own boxes only, so each step's best scale is chosen on its own at the end).
-                tried = self.model.cfg.motion_grid
-                preds = torch.stack([torch.stack([o["I_hat"] for o in roll(motion_scale=g)], 1).float()
-                                     for g in tried])
-                self._val.setdefault("grid", []).append(torch.stack([mse_per_step(p, truth) for p in preds]))
-                # The frames of the scales in use now (the grid's nearest), for the pictures.
-                now = self.model.motion_scale[:steps].cpu()
-                pick = (now[None] - torch.tensor(tried)[:, None]).abs().argmin(0)
-                pred = torch.stack([preds[int(g), :, k] for k, g in enumerate(pick)], 1)
-            else:
-                pred = torch.stack([o["I_hat"] for o in roll()], 1).float()
+                outs = self.model.rollout(frames[:, c0], steps, gt_since(batch.get("gt"), c0), **self._own)
+            pred = torch.stack([o["I_hat"] for o in outs], 1).float()
         mse = mse_per_step(pred, truth)
         copy = mse_per_step(copy_last(frames[:, c0], steps), truth)
         self._val["mse"].append(mse.detach())
@@ -278,22 +257,6 @@ class OPAModule(L.LightningModule):
             return
         mse = self.all_gather(torch.cat(self._val["mse"])).reshape(-1, self._val["mse"][0].shape[1])
         copy = self.all_gather(torch.cat(self._val["copy"])).reshape(-1, self._val["copy"][0].shape[1])
-        if self._val.get("grid"):
-            # model.fit_motion: each step's scale of least validation MSE from now on; val/mse (which picks
-            # best.ckpt, saved with these scales) is the model's at them.
-            g, k = self._val["grid"][0].shape[0], self._val["grid"][0].shape[2]
-            by_scale = self.all_gather(torch.cat(self._val["grid"], 1))  # (G, B, K); with ranks (R, G, B, K)
-            if by_scale.dim() == 4:
-                by_scale = by_scale.transpose(0, 1).reshape(g, -1, k)
-            before = self.model.motion_scales(k)
-            now = self.model.set_motion_scales(by_scale.mean(1))
-            best = by_scale.mean(1).argmin(0)
-            mse = by_scale[best, :, torch.arange(k)].transpose(0, 1)
-            if (now != before or not self._motion_said) and self.trainer.is_global_zero:
-                self._motion_said = True
-                ratio = ", ".join(f"{r:.3f}" for r in (mse.mean(0) / copy.mean(0).clamp(min=1e-12)).tolist())
-                self._say(f"model.fit_motion: each step's motion scaled by {', '.join(f'{x:g}' for x in now)} "
-                          f"from now on (validation MSE / copy-last per step {ratio})")
         self.log("val/mse", mse.mean(), prog_bar=True, rank_zero_only=True)
         for k in ("L_con_box", "L_con_box_static"):
             if self._val.get(k):
@@ -480,7 +443,7 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
         run_info["cache"] = {"folder": str(cache), "seconds": cache_seconds, "complete": bool(index["complete"]),
                              "videos": index.get("videos_done", len(index["videos"])), "of": len(index["videos"])}
         atomic_write_json(out / "run.json", run_info)
-        cached_train = CachedClips(cache, "train", cfg.clips, seed=cfg.seed, flip=cfg.staged.flip, moving=moving)
+        cached_train = CachedClips(cache, "train", cfg.clips, seed=cfg.seed, moving=moving)
         cached_val = CachedClips(cache, "val", cfg.val_clips)
         if len(cached_train) == 0:
             raise ValueError(f"{cache}: no cached training clips for {cfg.clips}")
@@ -494,7 +457,7 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
             # Only the objects: D's stage renders no frame, so none is read; nor features D neither reads nor changes.
             dyn = CachedClips(cache, "train", replace(cfg.clips, horizon=cfg.staged.dynamics_horizon),
                               seed=cfg.seed, frames=False, features=cfg.model.dynamics.reads_features,
-                              flip=cfg.staged.flip, moving=moving)
+                              moving=moving)
             if len(dyn) == 0:
                 raise ValueError(f"{cache}: no cached training clips of horizon {cfg.staged.dynamics_horizon} "
                                  f"for the dynamics stage; lower staged.dynamics_horizon")

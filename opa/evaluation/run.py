@@ -79,8 +79,6 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
                 raise ValueError(f"baseline static: {ckpt} is a {model.method} model, which has no dynamics D "
                                  f"of object boxes to hold")
             model.dynamics.hold_boxes = True
-            if hasattr(model.cfg, "fit_motion"):  # held boxes have no motion to scale: say nothing of it
-                model.cfg = replace(model.cfg, fit_motion=False)
         key = model.method if name == "__main__" else name
         n = 2
         while key in models:  # two runs of one method: number them, the paths are in "checkpoints"

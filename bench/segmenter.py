@@ -2,6 +2,12 @@
 
     python bench/segmenter.py [--backbones resnet18,resnet50] [--sizes 112,128] [--batch 4] [--steps 5]
     python bench/segmenter.py --data DATA [--config configs/pretrain-seg-cpu.yaml] [--steps 30] [key=value ...]
+    python bench/segmenter.py --run SEG
+
+With ``--run`` it reads a finished pre-training (``opa pretrain-seg``'s or the quickstart's
+``runs/pretrain-seg`` folder) and prints, per round, its steps per second of training and the mask
+AP50 it reached per minute of training, at each point of its AP curve and at its end: the figure a
+change to the segmenter or its schedule is judged by (compare runs of one machine kind).
 
 With ``--data`` it profiles ``opa pretrain-seg``'s step on DATA's pseudo labels
 instead, as pretrain-seg builds it (config file and overrides): seconds per
@@ -57,7 +63,7 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
 
     from opa import config as config_lib
     from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco
-    from opa.evaluation import segmentation
+    from opa.segmenter import ap as segmentation
     from opa.segmenter.pretrain import PretrainSegConfig, SegmenterModule, detect_fn, label_file, with_machine_precision
 
     cfg = with_machine_precision(config_lib.load(PretrainSegConfig, config, config_lib.parse_overrides(overrides)))
@@ -122,9 +128,50 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
           f"pretrain-seg runs it twice (before and after training)")
 
 
+def summarise_run(seg: str) -> None:
+    """Steps per second and mask AP50 per training minute of a finished pre-training, round by round."""
+    import json
+    import os
+    from pathlib import Path
+
+    from opa.runtime import machine
+
+    root = Path(seg)
+    # Several rounds train in SEG/round<r> (each with its round.json); one trains in SEG itself.
+    rounds = [(f.parent, json.loads(f.read_text())) for f in sorted(root.glob("round*/round.json"))]
+    if not rounds:
+        rounds = [(root, json.loads((root / "eval.json").read_text())["rounds"][0])]
+    here = machine()
+    print(f"{root}: {here['cpu']}, {here['cores']} cores, bfloat16 units: {here['cpu_bf16_units']} "
+          f"({os.environ.get('OMP_NUM_THREADS', torch.get_num_threads())} threads now)")
+    print(f"{'round':>5} {'step':>6} {'train min':>9} {'steps/s':>8} {'mask AP50':>9} {'AP50/min':>9}")
+    for folder, entry in rounds:
+        if entry.get("skipped"):
+            print(f"{entry['round']:>5} skipped: {entry['skipped']}")
+            continue
+        curve = folder / "ap_curve.json"
+        points = json.loads(curve.read_text())["points"] if curve.is_file() else []
+        for p in points:  # AP on the curve's frames, at training seconds (AP scoring not counted)
+            minutes = p["seconds"] / 60
+            print(f"{entry.get('round', 1):>5} {p['step']:>6} {minutes:>9.2f} {p['step'] / p['seconds']:>8.2f} "
+                  f"{p['all']:>9.3f} {p['all'] / minutes:>9.3f}   (AP curve, {len(points)} points)")
+        ap50, seconds = entry.get("mask_AP50"), entry.get("train_seconds")
+        if ap50 is not None and seconds:
+            minutes = seconds / 60
+            print(f"{entry.get('round', 1):>5} {entry['steps']:>6} {minutes:>9.2f} {entry['steps'] / seconds:>8.2f} "
+                  f"{ap50:>9.3f} {ap50 / minutes:>9.3f}   (end of round, eval split)")
+        elif ap50 is not None:
+            print(f"{entry.get('round', 1):>5} {entry.get('steps', '?'):>6} {'':>9} {'':>8} {ap50:>9.3f} "
+                  f"{'':>9}   (end of round; its training time was not recorded)")
+        if entry.get("cut_short"):
+            c = entry["cut_short"]
+            print(f"{'':>5} its {c['minutes']:g} min safety bound stopped it at step {c['step']} of {c['of']}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=None, help="profile opa pretrain-seg on this dataset's pseudo labels")
+    ap.add_argument("--run", default=None, help="summarise a finished pre-training folder: steps/s, AP50 per minute")
     ap.add_argument("--config", default="configs/pretrain-seg-cpu.yaml", help="with --data: the pretrain-seg config")
     ap.add_argument("overrides", nargs="*", metavar="key=value", help="with --data: config overrides")
     ap.add_argument("--backbones", default="resnet18,resnet50")
@@ -133,6 +180,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--proposals-detect", type=int, default=SegmenterConfig.proposals_detect)
     args = ap.parse_args()
+    if args.run:
+        summarise_run(args.run)
+        return
     if args.data:
         profile_pretrain(args.data, args.config, args.overrides, max(args.steps, 1))
         return

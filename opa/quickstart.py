@@ -152,9 +152,10 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
         log(format_quality(quality))
 
     seg_out = runs / "pretrain-seg"
-    budget = f", at most {cfg.pretrain.max_minutes:g} min" if cfg.pretrain.max_minutes else ""
-    _stage(log, 3, n_stages, f"pre-train the segmenter ({cfg.pretrain.steps} steps{budget}) -> {seg_out}", t0,
-           bounded)
+    later = cfg.pretrain.self_train.steps or cfg.pretrain.steps
+    steps = " + ".join([str(cfg.pretrain.steps)] + [str(later)] * (cfg.pretrain.rounds - 1))
+    budget = f", stopped at {cfg.pretrain.max_minutes:g} min if not done" if cfg.pretrain.max_minutes else ""
+    _stage(log, 3, n_stages, f"pre-train the segmenter ({steps} steps{budget}) -> {seg_out}", t0, bounded)
     if (seg_out / "segmenter.pt").is_file():
         log(f"{seg_out / 'segmenter.pt'}: done already")
     else:

@@ -46,7 +46,9 @@ def test_the_quickstarts_pretraining_is_the_cpu_pretraining_with_fewer_steps():
     written = {f"{k}.{kk}" if isinstance(v, dict) else k for k, v in raw.items() if k != "include"
                for kk in (v if isinstance(v, dict) else [None])}
     assert _differ(quick, seg_cpu) <= written
-    assert quick["segmenter"] == seg_cpu["segmenter"] and quick["max_minutes"] == 7.5
+    assert quick["segmenter"] == seg_cpu["segmenter"]
+    # Bounded by steps, so a seed names one segmenter; the time bound is only a safety net.
+    assert quick["schedule"] == "steps" and quick["max_minutes"] is not None
 
 
 def test_the_cpu_configs_agree_with_each_other():

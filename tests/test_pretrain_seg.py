@@ -119,7 +119,8 @@ def test_pretrain_under_bf16_autocast_trains_scores_and_draws_its_curve(tiny_lab
     # configs/pretrain-seg-cpu.yaml trains under bf16 where the CPU has bfloat16 units; where it has not, PyTorch
     # emulates them ~10 x slower, so this run is as small as covers the path: 2 steps, one frame a video scored.
     out = tmp_path / "seg"
-    cfg = _cfg(steps=2, val_every=2, viz=0, eval_every=100, curve_every=2, curve_frames=2, precision="bf16-mixed")
+    cfg = _cfg(steps=2, val_every=2, viz=0, eval_every=100, eval_frames=2, curve_every=2, curve_frames=2,
+               precision="bf16-mixed")
     report = pretrain_segmenter(tiny_labels, out, cfg, log=lambda m: None)
     assert 0 <= report["mask_AP50"] <= 1
     assert torch.load(out / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 2
@@ -209,3 +210,20 @@ def test_a_self_training_round_with_nothing_to_learn_hands_on_the_last_segmenter
     messages.clear()  # run again: the skip is remembered, nothing is retrained
     pretrain_segmenter(tiny_labels, out, cfg, log=messages.append)
     assert sum("already trained" in m for m in messages) == 1 and sum("skipped" in m for m in messages) == 1
+
+
+def test_the_same_seed_and_steps_give_the_same_segmenter_bit_for_bit(tiny_labels, tmp_path):
+    # The presets bound pre-training by steps, so that a seed names one segmenter on a machine kind; a
+    # round's time bound is only a safety net (here far away: it must not move the schedule, as the budget
+    # schedule's time share would).
+    from opa.segmenter.config import SelfTrainConfig
+
+    cfg = _cfg(rounds=2, viz=0, steps=2, self_train=SelfTrainConfig(score=0.01, overlap=1.0, steps=1),
+               precision="32-true", eval_frames=2, max_minutes=60.0)
+    runs = [pretrain_segmenter(tiny_labels, tmp_path / name, cfg, log=lambda m: None) for name in ("a", "b")]
+    a, b = (torch.load(tmp_path / name / "segmenter.pt", weights_only=True)["state_dict"] for name in ("a", "b"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert runs[0]["mask_AP50"] == runs[1]["mask_AP50"] and not any("cut_short" in e for e in runs[0]["rounds"])
+    labels = [json.loads((tmp_path / name / "round2" / "labels_train.json").read_text())["annotations"]
+              for name in ("a", "b")]
+    assert labels[0] == labels[1]

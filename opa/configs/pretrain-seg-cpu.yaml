@@ -11,9 +11,9 @@ batch_size: 4
 optimizer: adam
 lr: 0.0003
 warmup_steps: 50
-# budget: each round's cosine runs over its steps or its share of max_minutes, whichever ends first, so a round
-# the time bound stops still ends at rate 0 (docs/results.md, "The quickstart again, and pre-training's cosine").
-schedule: budget
+# steps: the cosine runs over each round's steps, so a seed names one segmenter on a machine kind; `budget` (the
+# time share too) reads the clock, which moves the rate run to run (docs/results.md, "Pre-training bounded by steps").
+schedule: steps
 grad_clip: 10.0
 skip_empty: true
 val_every: 250

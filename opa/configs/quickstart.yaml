@@ -6,19 +6,20 @@
 # (112 px, frames 4, 6, 8, 10) on the test split and on 16 videos of the unseen look.
 simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
 unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
-# The segmenter: configs/pretrain-seg-cpu.yaml's, with fewer steps. max_minutes bounds both rounds, so a slower
-# machine trains fewer steps, not for longer.
+# The segmenter: configs/pretrain-seg-cpu.yaml's, with fewer steps: 250 + 70, what 7.5 minutes bought a 2-core CPU
+# without bfloat16 units, so one seed gives one segmenter. max_minutes is a safety net for a slower machine (it
+# says so when it stops a round; docs/results.md, "Pre-training bounded by steps").
 pretrain:
   include: pretrain-seg-cpu.yaml
   accelerator: cpu
-  steps: 300
-  max_minutes: 7.5
+  steps: 250
+  max_minutes: 12.0
   warmup_steps: 30
   val_every: 100
   viz: 4
   eval_every: 2
   curve_every: 0
-  self_train: {every: 4, steps: 100}
+  self_train: {every: 4, steps: 70}
 # OPA and the baselines: configs/cpu.yaml's training (opa/quickstart.py reads that file), on the CPU, with the
 # wall-time budgets below in place of its max_minutes. Its pretrain section is not used: the segmenter is
 # pre-trained above and handed to every model that has one.

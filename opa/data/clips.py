@@ -1,6 +1,6 @@
 """Clips of a dataset for the learning stages: context frames + horizon frames.
 
-The paper's protocol (method notes): frames rendered at 224 px are resized
+The paper's protocol (the authors' evaluation): frames rendered at 224 px are resized
 bilinearly to 112 px, values in [0, 1]; one clip per video starting at frame
 4 with stride 2, one context frame and three predicted frames (4, 6, 8, 10).
 """

@@ -4,7 +4,7 @@ The paper adapts Mask R-CNN to a new environment without object annotation:
 optical flow between consecutive frames is thresholded at 1% of the image
 size, the remaining pixels are grouped into connected components, and the
 convex hull of each component is a pseudo ground-truth mask of the single
-class "object". The authors' implementation (method notes, "Pseudo ground
+class "object". The authors' implementation (as they describe it, "Pseudo ground
 truth") computed flow at the model resolution of 112 px, used 8-connected
 components and dropped components under 200 px.
 

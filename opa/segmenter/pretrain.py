@@ -283,8 +283,15 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
             log(f"{last}: resuming from step {torch.load(last, map_location='cpu', weights_only=False)['global_step']}")
         trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resuming else None)
     report["steps"] = trainer.global_step
+    seconds = training_seconds(trainer)  # fit()'s time: the AP scorings before and after are not in it (bench --run)
+    if seconds is not None:
+        report["train_seconds"] = round(seconds, 1)
     if cfg.max_minutes and trainer.global_step < cfg.steps:
-        log(f"{out}: its {cfg.max_minutes:.1f} min were spent at step {trainer.global_step} of {cfg.steps}")
+        # The steps are the budget; the time bound is a safety net for a slower machine, and says when it caught one.
+        report["cut_short"] = {"by": "max_minutes", "minutes": cfg.max_minutes, "step": trainer.global_step,
+                               "of": cfg.steps}
+        log(f"{out}: its {cfg.max_minutes:.1f} min were spent at step {trainer.global_step} of {cfg.steps}, so this "
+            f"segmenter is not the one its steps would give on a faster machine")
 
     seg = module.segmenter
     atomic_torch_save({"config": config_lib.to_dict(cfg.segmenter), "state_dict": seg.state_dict()},
@@ -335,6 +342,9 @@ def _round_entry(r: int, report: dict[str, Any], labels: Path, steps: int, secon
         entry["after"] = report["after"]
     if "motion_recall" in report:
         entry["motion_recall"] = report["motion_recall"]
+    for key in ("train_seconds", "cut_short"):
+        if key in report:
+            entry[key] = report[key]
     if self_training is not None:
         entry["self_training"] = self_training
     return entry

@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from opa import config as config_lib
+from opa.runtime import bf16_native
 from opa.segmenter.model import SegmenterConfig
 from opa.segmenter.pretrain import PretrainSegConfig, pretrain_segmenter
 
@@ -115,9 +117,10 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
     assert sum("already trained" in m for m in messages) == 2 and not any("resuming" in m for m in messages)
 
 
+@pytest.mark.skipif(not bf16_native("cpu"), reason="bfloat16 is emulated on this CPU (about 10 x slower: this "
+                    "test took 50 s), where precision: auto never chooses it; it runs where the CPU has the units")
 def test_pretrain_under_bf16_autocast_trains_scores_and_draws_its_curve(tiny_labels, tmp_path):
-    # configs/pretrain-seg-cpu.yaml trains under bf16 where the CPU has bfloat16 units; where it has not, PyTorch
-    # emulates them ~10 x slower, so this run is as small as covers the path: 2 steps, one frame a video scored.
+    # configs/pretrain-seg-cpu.yaml trains under bf16 where the CPU has bfloat16 units: 2 steps, two frames scored.
     out = tmp_path / "seg"
     cfg = _cfg(steps=2, val_every=2, viz=0, eval_every=100, eval_frames=2, curve_every=2, curve_frames=2,
                precision="bf16-mixed")

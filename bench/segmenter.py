@@ -144,7 +144,10 @@ def summarise_run(seg: str) -> None:
     here = machine()
     print(f"{root}: {here['cpu']}, {here['cores']} cores, bfloat16 units: {here['cpu_bf16_units']} "
           f"({os.environ.get('OMP_NUM_THREADS', torch.get_num_threads())} threads now)")
-    print(f"{'round':>5} {'step':>6} {'train min':>9} {'steps/s':>8} {'mask AP50':>9} {'AP50/min':>9}")
+    # Minutes count from the first round's first step: a later round's AP50 was bought by every round before it.
+    print(f"{'round':>5} {'step':>6} {'train min':>9} {'steps/s':>8} {'mask AP50':>9} {'AP50/min':>9}   "
+          f"(minutes and AP50 per minute over all rounds so far)")
+    before = 0.0
     for folder, entry in rounds:
         if entry.get("skipped"):
             print(f"{entry['round']:>5} skipped: {entry['skipped']}")
@@ -152,17 +155,18 @@ def summarise_run(seg: str) -> None:
         curve = folder / "ap_curve.json"
         points = json.loads(curve.read_text())["points"] if curve.is_file() else []
         for p in points:  # AP on the curve's frames, at training seconds (AP scoring not counted)
-            minutes = p["seconds"] / 60
+            minutes = (before + p["seconds"]) / 60
             print(f"{entry.get('round', 1):>5} {p['step']:>6} {minutes:>9.2f} {p['step'] / p['seconds']:>8.2f} "
                   f"{p['all']:>9.3f} {p['all'] / minutes:>9.3f}   (AP curve, {len(points)} points)")
         ap50, seconds = entry.get("mask_AP50"), entry.get("train_seconds")
         if ap50 is not None and seconds:
-            minutes = seconds / 60
+            minutes = (before + seconds) / 60
             print(f"{entry.get('round', 1):>5} {entry['steps']:>6} {minutes:>9.2f} {entry['steps'] / seconds:>8.2f} "
                   f"{ap50:>9.3f} {ap50 / minutes:>9.3f}   (end of round, eval split)")
         elif ap50 is not None:
             print(f"{entry.get('round', 1):>5} {entry.get('steps', '?'):>6} {'':>9} {'':>8} {ap50:>9.3f} "
                   f"{'':>9}   (end of round; its training time was not recorded)")
+        before += seconds or 0.0
         if entry.get("cut_short"):
             c = entry["cut_short"]
             print(f"{'':>5} its {c['minutes']:g} min safety bound stopped it at step {c['step']} of {c['of']}")

@@ -30,13 +30,12 @@ from opa.data.augment import Augmented
 from opa.data.coco import CocoInstances, collate_instances, ground_truth_coco, load_image
 from opa.data.store import Store
 from opa.segmenter.ap import (binary_masks, evaluate_detector, format_ap, format_motion_recall, mean_ap,
-                                        motion_recall)
+                              motion_recall)
 from opa.io import atomic_torch_save, atomic_write_bytes, atomic_write_json, read_image, read_json, read_torch_file, write_image
 from opa.segmenter.config import PretrainSegConfig
 from opa.runtime import with_machine_precision
 from opa.segmenter.model import Segmenter, build_segmenter
-from opa.engine import AtomicCheckpointIO
-from opa.engine import lightning_log
+from opa.engine import AtomicCheckpointIO, lightning_log
 from opa.segmenter.self_train import evenly_spaced
 from opa.viz import grid, overlay, write_index
 

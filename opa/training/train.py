@@ -34,9 +34,8 @@ from opa.segmenter.config import PretrainSegConfig
 from opa.runtime import with_machine_precision
 from opa.training import calibrate
 from opa.training.cache import CachedClips, build_cache, frame_objects
-from opa.engine import AtomicCheckpointIO
+from opa.engine import AtomicCheckpointIO, lightning_log
 from opa.training.ema import WeightEMA
-from opa.engine import lightning_log
 from opa.segmenter.pretrain import label_file, pretrain_segmenter, training_seconds, warn_without_masks
 from opa.viz import grid, to_uint8
 

@@ -430,3 +430,130 @@ def test_a_dollying_camera_grows_the_scene_it_moves_towards():
     bottom = min(range(len(scene.objects)), key=lambda i: scene.objects[i].pos[2])
     area0, area5 = truth[0][bottom]["area"], truth[5][bottom]["area"]
     assert (area5 > 1.1 * area0) if scene.camera["speed"] > 0 else (area5 < area0 / 1.1)
+
+
+# ------------------------------------------------- a test set that behaves like a recording
+
+
+def _short(**kw: Any) -> SimConfig:
+    return SimConfig(**{**TINY, "videos": 1, "frames": 6, **kw})
+
+
+def test_recording_options_off_render_the_frames_as_before():
+    """Shake, blur and noise at their defaults render what one plain render per frame did before they existed."""
+    defaults = SimConfig()
+    assert (defaults.camera_shake, defaults.motion_blur, defaults.sensor_noise) == (0.0, 1, 0.0)
+    for motion in ("none", "pan"):
+        cfg = _short(camera_motion=motion, camera_speed=1.0, look="hard")
+        scene, frames, truth = sim.simulate_video(cfg, 0)
+        assert "shake" not in scene.camera
+        render = sim.Simulation(cfg, scene_lib.sample_scene(cfg, 0))
+        before, before_truth = [], []
+        for t in range(cfg.frames):  # the loop simulate_video ran before the options
+            if t > 0:
+                render.step_frame()
+            render.move_camera(t)
+            before.append(render.render_rgb())
+            before_truth.append(render.frame_truth(render.render_ids()))
+        render.close()
+        assert all(np.array_equal(a, b) for a, b in zip(frames, before)), motion
+        assert truth == before_truth
+
+
+def _colour_agreement(frame: np.ndarray, truth: list[dict[str, Any]], colours: list[str]) -> float:
+    """Over the objects' masks (15 px or more), the least share of mask pixels whose hue is the object's colour."""
+    palette = np.array(list(COLORS.values()))
+    rgb = frame.astype(float) / np.maximum(frame.max(-1, keepdims=True), 1e-6)
+    nearest = np.argmin(((rgb[:, :, None] - palette) ** 2).sum(-1), -1)
+    shares = [(nearest[m] == list(COLORS).index(colours[o["id"] - 1])).mean()
+              for o in truth if (m := decode_mask(o["mask"])).sum() >= 15]
+    return min(shares)
+
+
+def test_camera_shake_moves_a_still_scene_and_its_masks_follow():
+    still_scene, still, still_truth = sim.simulate_video(_short(stable_fraction=1.0), 0)
+    scene, shaken, truth = sim.simulate_video(_short(stable_fraction=1.0, camera_shake=1.0), 0)
+    assert scene.objects == still_scene.objects and scene.camera["shake"]["degrees"] == 1.0
+    # Nothing falls: the still camera's frames barely change, the shaken one's move every frame.
+    assert max(np.abs(still[t].astype(float) - still[0]).mean() for t in range(1, 6)) < 0.5
+    assert min(np.abs(shaken[t].astype(float) - shaken[t - 1]).mean() for t in range(1, 6)) > 3
+    centres = np.array([[o["center"] for o in f] for f in truth])
+    still_centres = np.array([[o["center"] for o in f] for f in still_truth])
+    assert np.abs(centres - still_centres).max() > 1  # px at 64 px: the projection moved with the camera
+    colours = [o.color for o in scene.objects]
+    for t in range(6):
+        # The masks lie on the shaken frame's objects; the still camera's masks would not.
+        own = _colour_agreement(shaken[t], truth[t], colours)
+        assert own > 0.85 and own > _colour_agreement(shaken[t], still_truth[t], colours) + 0.1, t
+
+
+def test_camera_shake_composes_with_a_pan():
+    kw = dict(stable_fraction=1.0, camera_speed=1.0)
+    centres = {}
+    for motion in ("none", "pan"):
+        for shake in (0.0, 1.0):
+            _, _, truth = sim.simulate_video(_short(camera_motion=motion, camera_shake=shake, **kw), 0)
+            centres[motion, shake] = np.array([[o["center"] for o in f] for f in truth])
+    assert np.abs(centres["pan", 0.0] - centres["none", 0.0]).max() > 3
+    # The pan's shift and the shake's add up (to a tenth of a pixel or two, the small-angle error).
+    shake_alone = centres["none", 1.0] - centres["none", 0.0]
+    shake_in_pan = centres["pan", 1.0] - centres["pan", 0.0]
+    assert np.abs(shake_alone).max() > 1 and np.abs(shake_in_pan - shake_alone).max() < 0.5
+    sim.simulate_video(_short(camera_motion="dolly", camera_speed=2.0, camera_shake=1.0, frames=3), 0)
+
+
+def test_sensor_noise_repeats_and_has_the_given_sigma():
+    scene, clean, clean_truth = sim.simulate_video(_short(), 0)
+    _, noisy, truth = sim.simulate_video(_short(sensor_noise=4.0), 0)
+    _, again, _ = sim.simulate_video(_short(sensor_noise=4.0), 0)
+    _, other_seed, _ = sim.simulate_video(_short(sensor_noise=4.0), 1)
+    assert all(np.array_equal(a, b) for a, b in zip(noisy, again))
+    assert truth == clean_truth  # ground truth comes from the clean geometry
+    diff = np.stack(noisy).astype(float) - np.stack(clean)
+    assert abs(diff.std() - 4.0) < 0.4 and abs(diff.mean()) < 0.3
+    assert not np.array_equal(noisy[0].astype(int) - clean[0], other_seed[0].astype(int) - clean[0])
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    padded, out = np.pad(mask, r), np.zeros_like(mask)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            out |= padded[dy:dy + mask.shape[0], dx:dx + mask.shape[1]]
+    return out
+
+
+def test_motion_blur_changes_only_where_things_move():
+    _, sharp, sharp_truth = sim.simulate_video(_short(frames=8), 0)
+    _, blurred, truth = sim.simulate_video(_short(frames=8, motion_blur=3), 0)
+    assert truth == sharp_truth  # the same physics, split into parts; masks of the frame's own time
+    assert np.array_equal(blurred[0], sharp[0])  # the stack starts at rest and the camera stands still
+    changed = inside = 0
+    for t in range(1, 8):
+        blur = (blurred[t] != sharp[t]).any(-1)
+        moved = _dilate((sharp[t] != sharp[t - 1]).any(-1), 1)
+        changed, inside = changed + blur.sum(), inside + (blur & moved).sum()
+    assert changed > 200 and inside >= 0.95 * changed
+
+
+def test_recording_options_reject_bad_values():
+    for bad in ({"camera_shake": -0.1}, {"camera_shake": float("nan")}, {"motion_blur": 0},
+                {"motion_blur": 43}, {"motion_blur": 2.5}, {"sensor_noise": -1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            SimConfig(**bad)
+    SimConfig(motion_blur=42)  # one render per physics step is the most there is
+
+
+def test_recording_options_are_flags_saved_with_the_data_set(tmp_path, capsys):
+    out = tmp_path / "cam"
+    args = ["simulate", str(out), "--videos", "1", "--frames", "3", "--size", "32", "--camera-motion", "pan",
+            "--camera-shake", "0.3", "--motion-blur", "2", "--sensor-noise", "4"]
+    assert main(args) == 0
+    saved = (out / "simulate.yaml").read_text()
+    assert "camera_shake: 0.3" in saved and "motion_blur: 2" in saved and "sensor_noise: 4" in saved
+    meta = json.loads(next((out / "videos").glob("*/video.json")).read_text())
+    assert meta["camera"]["shake"]["degrees"] == 0.3
+    capsys.readouterr()
+    assert main([*args[:-1], "5"]) == 2  # resuming with other noise would mix two kinds of video
+    assert "sensor_noise: 4.0 -> 5.0" in capsys.readouterr().err
+    assert main(["simulate", str(tmp_path / "bad"), "--motion-blur", "0"]) == 2
+    assert "motion_blur" in capsys.readouterr().err

@@ -18,11 +18,34 @@ def _vec(v: Any) -> str:
     return " ".join(f"{float(x):.6g}" for x in v)
 
 
-def _camera_pose(cam: dict[str, Any], frame: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Camera position and its right/up axes (MuJoCo cameras look along -z) at video frame ``frame``.
+def _shake_angles(shake: dict[str, Any], frame: float) -> tuple[float, float, float]:
+    """Yaw, pitch and roll (radians) of a hand-held camera's shake at video time ``frame`` (in frames).
+
+    Each axis sums ``SHAKE_WAVES`` unit sinusoids scaled so that its standard
+    deviation over time is ``shake["degrees"]``.
+    """
+    def axis(waves: list[list[float]]) -> float:
+        amp = shake["degrees"] * math.sqrt(2 / len(waves))  # a sinusoid of amplitude a has variance a^2 / 2
+        return math.radians(amp * sum(math.sin(2 * math.pi * f * frame + phase) for f, phase in waves))
+
+    return axis(shake["yaw"]), axis(shake["pitch"]), axis(shake["roll"])
+
+
+def _rotation(axis: int, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    i, j = [k for k in range(3) if k != axis]
+    r = np.eye(3)
+    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+    return r
+
+
+def _camera_pose(cam: dict[str, Any], frame: float = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera position and its right/up axes (MuJoCo cameras look along -z) at video time ``frame`` (in frames).
 
     A panning camera (``cam["motion"]``) turns ``speed`` degrees a frame about the vertical through its
     position; a dollying one moves ``speed`` per cent of its distance a frame along its view (positive: closer).
+    A shaking one (``cam["shake"]``) then turns about its own axes by ``_shake_angles``: the hand turns the
+    camera about where it is, which moves the image far more than a hand's few millimetres of travel would.
     """
     el, az = math.radians(cam["elevation"]), math.radians(cam["azimuth"])
     look = np.array([cam["lookat_x"], cam["lookat_y"], cam["lookat_z"]])
@@ -39,6 +62,10 @@ def _camera_pose(cam: dict[str, Any], frame: int = 0) -> tuple[np.ndarray, np.nd
     right = np.cross(fwd, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
     up = np.cross(right, fwd)
+    if "shake" in cam:
+        yaw, pitch, roll = _shake_angles(cam["shake"], frame)
+        axes = np.column_stack([right, up, -fwd]) @ _rotation(1, yaw) @ _rotation(0, pitch) @ _rotation(2, roll)
+        right, up = axes[:, 0], axes[:, 1]
     return pos, right, up
 
 

@@ -28,6 +28,10 @@ SIZE_RANGE = (0.5, 1.0)  # ShapeStacks: cuboid sides, cylinder diameter/height, 
 VCOM_MARGIN = 0.05  # how far outside the top face a violated centre of mass lies
 GAP = 1e-3  # vertical clearance between stacked objects, so nothing starts interpenetrating
 FRAMING = 1.0  # camera distance per unit of stack height and tan(fovy/2): the stack spans half the image
+SHAKE_WAVES = 6  # sinusoids summed per axis of a hand-held camera's shake
+# Their frequencies, cycles per frame: from a slow sway to a tremor near 3 Hz at 8 fps, below the
+# frame rate's Nyquist limit (0.5), so the shake reads as jitter rather than flicker.
+SHAKE_CYCLES = (0.02, 0.35)
 
 
 @dataclass
@@ -148,6 +152,19 @@ def _sample_camera(rng: np.random.Generator, cfg: SimConfig, objs: list[Obj], he
     return camera
 
 
+def _sample_shake(rng: np.random.Generator, degrees: float) -> dict[str, Any]:
+    """Band-limited noise of a hand-held camera's yaw, pitch and roll: random sinusoids per axis.
+
+    A sum of sinusoids, unlike a random walk, is defined at any real time
+    (motion blur renders between frames, and before frame 0) and stays near
+    the framing however long the video. ``mjcf._shake_angles`` evaluates it.
+    """
+    lo, hi = SHAKE_CYCLES
+    waves = {axis: [[float(rng.uniform(lo, hi)), float(rng.uniform(0, 2 * math.pi))] for _ in range(SHAKE_WAVES)]
+             for axis in ("yaw", "pitch", "roll")}
+    return {"degrees": degrees, **waves}
+
+
 def sample_scene(cfg: SimConfig, index: int) -> Scene:
     """Draw the stack, its violation, camera and look of video ``index`` (no physics yet)."""
     seed = video_seed(cfg.seed, index)
@@ -196,6 +213,9 @@ def sample_scene(cfg: SimConfig, index: int) -> Scene:
         # Its own stream: the stack, look and pose of every video are those of the same seed without motion.
         sign = float(np.random.default_rng([seed, 1]).choice([-1.0, 1.0]))
         camera.update(motion=cfg.camera_motion, speed=sign * cfg.camera_speed)
+    if cfg.camera_shake > 0:
+        # Its own stream too, so shaking leaves the stack, look and pan direction of the seed as they were.
+        camera["shake"] = _sample_shake(np.random.default_rng([seed, 2]), cfg.camera_shake)
     return Scene(seed=seed, objects=objs, violation=violation, level=level, camera=camera, look=_sample_look(rng, cfg.look))
 
 

@@ -79,6 +79,14 @@ class SimConfig:
         "along its view towards or away from the stack, so the background grows or shrinks about the centre")
     camera_speed: float = option(0.6, "pan: degrees the camera turns per frame (0.6: about 1.3 px a frame at 112 "
                                       "px); dolly: per cent of its distance it moves per frame")
+    camera_shake: float = option(0.0, "hand-held shake: standard deviation in degrees of a smooth random jitter of "
+                                      "the camera's yaw, pitch and roll, drawn per video (0.3: about 1 px at 112 px); "
+                                      "0: off")
+    motion_blur: int = option(1, "each frame is the mean of this many renders at even times from just after the "
+                                 "previous frame to this one, physics and camera both moving (at most "
+                                 "steps_per_frame); 1: off")
+    sensor_noise: float = option(0.0, "standard deviation of Gaussian noise, in 0-255 intensity units, added to "
+                                      "every stored RGB value, drawn per video; 0: off")
     seed: int = option(0, "run seed; video i is seeded from (seed, i)")
     splits: str = option("0.8,0.1,0.1", "train,val,test fractions")
     workers: int = option(1, "parallel rendering processes")
@@ -102,6 +110,15 @@ class SimConfig:
             raise ValueError(f"a dolly of camera_speed {self.camera_speed} % a frame over {self.frames} frames moves "
                              f"the camera half its distance or more, into the stack; use a camera_speed under "
                              f"{50 / max(self.frames - 1, 1):.3g}")
+        if not (math.isfinite(self.camera_shake) and self.camera_shake >= 0):
+            raise ValueError(f"camera_shake is degrees of jitter, >= 0 (0: off), got {self.camera_shake}")
+        if isinstance(self.motion_blur, bool) or not isinstance(self.motion_blur, int) \
+                or not 1 <= self.motion_blur <= self.steps_per_frame:
+            raise ValueError(f"motion_blur is a whole number of renders per frame from 1 (off) to steps_per_frame "
+                             f"({self.steps_per_frame}, renders lie on physics steps), got {self.motion_blur!r}")
+        if not (math.isfinite(self.sensor_noise) and self.sensor_noise >= 0):
+            raise ValueError(f"sensor_noise is a standard deviation in 0-255 units, >= 0 (0: off), got "
+                             f"{self.sensor_noise}")
         store.parse_splits(self.splits)
         parse_shard(self.shard)
 
@@ -149,6 +166,9 @@ class Simulation:
         self.face_ids = {mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"face_{w}")
                          for w in ("back", "left", "right")} - {-1}
         mujoco.mj_forward(self.model, self.data)
+        # Frame 0's camera, to come back to after motion blur rendered it at earlier times.
+        self._start_pose = self.model.cam_pos[self.cam_id].copy(), self.model.cam_quat[self.cam_id].copy()
+        self._moved = False
 
     def update_scene(self) -> None:
         """The renderer's scene from the camera, with the wall faces (randomised looks) as shadowless decoration."""
@@ -161,16 +181,23 @@ class Simulation:
             if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and g.objid in self.face_ids:
                 g.category = mujoco.mjtCatBit.mjCAT_DECOR
 
-    def step_frame(self) -> None:
-        mujoco.mj_step(self.model, self.data, nstep=self.cfg.steps_per_frame)
+    def step_frame(self, steps: int | None = None) -> None:
+        mujoco.mj_step(self.model, self.data, nstep=self.cfg.steps_per_frame if steps is None else steps)
 
-    def move_camera(self, frame: int) -> None:
-        """The camera where it is at video frame ``frame`` (a moving camera; a still one stays put)."""
-        if self.scene.camera.get("motion", "none") == "none" or frame == 0:
-            return  # frame 0's pose is the model's own (a quaternion round trip would move it by float noise)
-        pos, right, up = _camera_pose(self.scene.camera, frame)
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, np.column_stack([right, up, np.cross(right, up)]).flatten())
+    def move_camera(self, frame: float) -> None:
+        """The camera where it is at video time ``frame``, in frames (moving or shaking; a still one stays put)."""
+        cam = self.scene.camera
+        if cam.get("motion", "none") == "none" and "shake" not in cam:
+            return
+        if frame == 0:
+            if not self._moved:
+                return  # frame 0's pose is the model's own (a quaternion round trip would move it by float noise)
+            pos, quat = self._start_pose
+        else:
+            pos, right, up = _camera_pose(cam, frame)
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, np.column_stack([right, up, np.cross(right, up)]).flatten())
+        self._moved = frame != 0
         self.model.cam_pos[self.cam_id] = pos
         self.model.cam_quat[self.cam_id] = quat
         mujoco.mj_camlight(self.model, self.data)  # cam_xpos / cam_xmat, which rendering and projection read
@@ -220,17 +247,43 @@ class Simulation:
         self.renderer.close()
 
 
+def _expose(renders: list[np.ndarray], noise: float, rng: np.random.Generator | None) -> np.ndarray:
+    """A stored frame from its sub-frame renders: their mean (motion blur) plus Gaussian sensor noise, in uint8."""
+    if len(renders) == 1 and rng is None:
+        return renders[0]  # off: the render itself, bit for bit
+    img = np.mean(renders, axis=0)
+    if rng is not None:
+        img = img + rng.normal(0.0, noise, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
 def simulate_video(cfg: SimConfig, index: int, with_truth: bool = True):
-    """Frames (list of RGB arrays) and per-frame ground truth of video ``index``."""
+    """Frames (list of RGB arrays) and per-frame ground truth of video ``index``.
+
+    Motion blur (``motion_blur`` n > 1) is rendered, not approximated: the
+    physics steps from frame t-1 to t are taken in n parts, and frame t is the
+    mean of the renders after each part, the camera moved to each part's time
+    (t - (n-1)/n, ..., t). Frame 0 has no physics before it, so its renders
+    show the stack as it starts, at rest, and only the camera's path moves.
+    Sensor noise is added to that mean, from the video's own stream. Ground
+    truth is the segmentation of time t itself, from the same (moved, shaken)
+    camera: sharp and noise-free, as the stored frame's geometry is.
+    """
     scene = sample_scene(cfg, index)
     sim = Simulation(cfg, scene)
+    n = cfg.motion_blur
+    ends = [round(k * cfg.steps_per_frame / n) for k in range(n + 1)]  # physics steps done after each part
+    rng = np.random.default_rng([scene.seed, 3]) if cfg.sensor_noise > 0 else None
     frames, truth = [], []
     try:
         for t in range(cfg.frames):
-            if t > 0:
-                sim.step_frame()
-            sim.move_camera(t)
-            frames.append(sim.render_rgb())
+            renders = []
+            for k in range(1, n + 1):
+                if t > 0:
+                    sim.step_frame(ends[k] - ends[k - 1])
+                sim.move_camera(t if k == n else t - (n - k) / n)
+                renders.append(sim.render_rgb())
+            frames.append(_expose(renders, cfg.sensor_noise, rng))
             if with_truth:
                 truth.append(sim.frame_truth(sim.render_ids()))
     finally:
@@ -273,7 +326,8 @@ def _render_one(args: tuple[SimConfig, int, str, str]) -> tuple[str, int]:
 
 _FIXED_KEYS = ("frames", "size", "min_height", "max_height", "shapes", "look", "stable_fraction",
                "vpsf_fraction", "unique_colors", "timestep", "steps_per_frame", "fovy", "elevation",
-               "camera_motion", "camera_speed", "seed", "splits", "videos")
+               "camera_motion", "camera_speed", "camera_shake", "motion_blur", "sensor_noise", "seed", "splits",
+               "videos")
 
 
 # What a look renders, versioned: the same settings render other pictures after a change

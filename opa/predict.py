@@ -5,6 +5,7 @@
     result = p.predict(image, steps=3)   # image: (H, W, 3) uint8 RGB
     result.frames                        # (K, S, S, 3) uint8, S the model's resolution
     result.objects[k]                    # step k: [{"entity", "box", "score", "mask"}, ...]
+    result.guarded_steps                 # steps whose frame is the input, copied by model.fallback
 
 Boxes are ``[x0, y0, x1, y1]`` in pixels of the predicted frames; masks are COCO
 RLE (pycocotools) at that size. Models that need ground truth (``opa-oracle``,
@@ -36,9 +37,11 @@ class Prediction:
     frames: np.ndarray  # (K, S, S, 3) uint8
     objects: list[list[dict[str, Any]]] = field(default_factory=list)  # per step, per object
     fit: str = "crop"  # how the input (and any real future shown beside it) was fitted to S x S
+    # model.fallback: the steps (1-based) whose frame is the input, copied by the guard; objects stay D's.
+    guarded_steps: list[int] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
-        return {"size": int(self.frames.shape[1]), "steps": [
+        return {"size": int(self.frames.shape[1]), "guarded_steps": list(self.guarded_steps), "steps": [
             {"step": k + 1, "objects": objs} for k, objs in enumerate(self.objects)]}
 
 
@@ -109,6 +112,10 @@ class Predictor:
         else:
             outs = self.model.rollout(x, steps)
         frames = np.stack([to_uint8(o["I_hat"][0]) for o in outs])
+        guarded = [k for k, o in enumerate(outs, 1) if o.get("fallback")]
+        if guarded and log is not None:
+            log(f"step(s) {', '.join(map(str, guarded))}: the input frame, copied by model.fallback (the model's "
+                "validation MSE there was above copy-last's); the objects there are still D's prediction")
         objects: list[list[dict[str, Any]]] = []
         for o in outs:
             step: list[dict[str, Any]] = []
@@ -124,7 +131,7 @@ class Predictor:
                         item["held"] = bool(o["held"][0, e])
                     step.append(item)
             objects.append(step)
-        return Prediction(rgb, frames, objects, self.fit)
+        return Prediction(rgb, frames, objects, self.fit, guarded)
 
 
 

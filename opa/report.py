@@ -17,7 +17,7 @@ import html
 from pathlib import Path
 from typing import Any
 
-from opa.evaluation.tables import fmt, metric_rows
+from opa.evaluation.tables import fmt, guarded_lines, metric_rows
 from opa.io import atomic_write_text, read_json
 from opa.viz import save_figure
 
@@ -44,6 +44,8 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 
 def metrics_table(report: dict[str, Any]) -> str:
     out = _table(*metric_rows(report))
+    # model.fallback: the steps a guarded model copies, beside its as-trained rows in the table.
+    out += "".join(f"<p>{html.escape(line)}</p>" for line in guarded_lines(report))
     obj_rows = []
     for name, v in report["models"].items():
         o = v.get("objects")

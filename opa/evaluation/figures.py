@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from opa.evaluation.tables import scored_models
 from opa.io import write_image
 from opa.viz import caption, grid, label_rows, save_figure, write_gif
 
@@ -46,7 +47,7 @@ def error_curves(report: dict[str, Any], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    models = report["models"]
+    models = scored_models(report)  # a guarded model's curve, and its own frames' beside it
     metrics = [m for m in ("mse", "psnr", "ssim", "lpips") if any(m in v for v in models.values())]
     if not metrics:
         return None

@@ -20,6 +20,7 @@ from opa.evaluation.metrics import (FRAME_METRICS, PSNR_CAP, list_summary, load_
                                     ratio_summary, ssim_per_step, step_summary)
 from opa.evaluation.objects import (PER_STEP_OBJECT_KEYS, gradient_energy, motion_summary, moved_regions,
                                     object_errors, sharpness_summary, where_flag)
+from opa.evaluation.tables import as_trained_name
 from opa.viz import to_uint8
 
 
@@ -50,6 +51,13 @@ class CopyLast:
         return [{"I_hat": image} for _ in range(steps)]
 
 
+def guarded_steps(model: Any) -> list[int]:
+    """The predicted steps (1-based) at which ``model``'s model.fallback returns the input frame; [] for a model
+    without the guard, or whose checkpoint records no losing step."""
+    steps = getattr(model, "fallback_steps", None)
+    return list(steps()) if callable(steps) else []
+
+
 @torch.no_grad()
 def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None = None,
              log: Callable[[str], None] = print) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -60,6 +68,11 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
     ``masks``, ``valid``). The drawings are, per model, the predicted frames of the first
     ``cfg.samples`` clips (``frames``: (n, T, H, W, 3) uint8, truth under ``"truth"``) and,
     for object-centric models, the parts of the composite (``parts``).
+
+    A model whose model.fallback guards steps (``fallback_steps()``, OPA) is scored twice from one rollout: as
+    guarded under its name (what ``opa predict`` gives), its entry's ``guarded_steps`` naming the steps that are
+    the input frame, and as trained (``rollout(..., fallback=False)``) in its entry's ``as_trained``, with the
+    same frame metrics and ratio to copy-last; drawn as :func:`opa.evaluation.tables.as_trained_name`.
     """
     from tqdm import tqdm
 
@@ -74,11 +87,16 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
         raise ValueError(f"{root}: no {cfg.split} clips for {clips}")
     lpips_fn, lpips_msg = load_lpips() if cfg.lpips else (None, "LPIPS not requested")
     log(lpips_msg)
-    values: dict[str, dict[str, list[torch.Tensor]]] = {n: {m: [] for m in FRAME_METRICS} for n in models}
+    # A step past the horizon changes nothing evaluated here: such a model is scored once.
+    guarded = {n: [k for k in guarded_steps(m) if k <= clips.horizon] for n, m in models.items()}
+    guarded = {n: ks for n, ks in guarded.items() if ks}
+    # Each guarded model's frames as trained are scored under their own key, beside every other model's.
+    scored = [s for n in models for s in ([n, as_trained_name(n)] if n in guarded else [n])]
+    values: dict[str, dict[str, list[torch.Tensor]]] = {n: {m: [] for m in FRAME_METRICS} for n in scored}
     objects: dict[str, dict[str, list]] = {}
-    sharp: dict[str, list[torch.Tensor]] = {n: [] for n in models}
+    sharp: dict[str, list[torch.Tensor]] = {n: [] for n in scored}
     sharp_truth: list[torch.Tensor] = []
-    draw: dict[str, Any] = {"truth": [], "frames": {n: [] for n in models}, "parts": {}}
+    draw: dict[str, Any] = {"truth": [], "frames": {n: [] for n in scored}, "parts": {}}
     loader = DataLoader(ds, batch_size=cfg.batch_size, collate_fn=collate_clips)
     for batch in tqdm(loader, desc=f"evaluate {cfg.split}", unit="batch", dynamic_ncols=True):
         frames = batch["frames"]
@@ -103,17 +121,28 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
             history = c0 and getattr(model, "takes_history", False)
             seen = gt if history else gt_since(gt, c0)
             seen = {**seen, "future": truth} if getattr(model, "needs_future", False) and seen is not None else seen
-            outs = (model.rollout(context, steps, seen, history=frames[:, :c0]) if history
-                    else model.rollout(context, steps, seen))
-            pred = torch.stack([o["I_hat"] for o in outs], 1).float().clamp(0, 1)
-            v = values[name]
-            v["mse"].append(mse_per_step(pred, truth))
-            v["psnr"].append(psnr_per_step(pred, truth))
-            v["ssim"].append(ssim_per_step(pred, truth))
-            if lpips_fn is not None:
-                v["lpips"].append(lpips_fn(pred.flatten(0, 1), truth.flatten(0, 1)).view(pred.shape[:2]))
-            if region is not None:
-                sharp[name].append(gradient_energy(pred, region))
+            kw = {"history": frames[:, :c0]} if history else {}
+            if name in guarded:  # one rollout, scored as trained and as the guard returns it
+                own = model.rollout(context, steps, seen, fallback=False, **kw)
+                outs = model.guard(context, own)
+                runs = [(name, outs), (as_trained_name(name), own)]
+            else:
+                outs = model.rollout(context, steps, seen, **kw)
+                own, runs = outs, [(name, outs)]
+            for key, rolled in runs:
+                pred = torch.stack([o["I_hat"] for o in rolled], 1).float().clamp(0, 1)
+                v = values[key]
+                v["mse"].append(mse_per_step(pred, truth))
+                v["psnr"].append(psnr_per_step(pred, truth))
+                v["ssim"].append(ssim_per_step(pred, truth))
+                if lpips_fn is not None:
+                    v["lpips"].append(lpips_fn(pred.flatten(0, 1), truth.flatten(0, 1)).view(pred.shape[:2]))
+                if region is not None:
+                    sharp[key].append(gradient_energy(pred, region))
+                if need:
+                    draw["frames"][key].extend(
+                        np.stack([to_uint8(context[i])] + [to_uint8(p) for p in pred[i]]) for i in range(need))
+            # The guard changes frames only: the objects (D's boxes and masks) are the same in both.
             if gt is not None and "boxes_in" in outs[0]:
                 errs = object_errors(outs, gt, clips.context, frames.shape[-1])
                 acc = objects.setdefault(name, {
@@ -124,14 +153,12 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                         acc[key][k].extend(errs[key][k])
                 for key in ("matched", "objects", "entities", "moving", "moving_matched"):
                     acc[key] += errs[key]
-            if need:
-                draw["frames"][name].extend(
-                    np.stack([to_uint8(context[i])] + [to_uint8(p) for p in pred[i]]) for i in range(need))
-                if "I_obj" in outs[0]:
-                    parts = draw["parts"].setdefault(name, [])
-                    for i in range(need):
-                        parts.append({key: np.stack([to_uint8(o[key][i].expand(3, -1, -1)) for o in outs])
-                                      for key in ("I_hat", "I_obj", "I_back", "I_synth")})
+            # The composite's parts are of the frame G drew (as trained), which the guard may have replaced.
+            if need and "I_obj" in own[0]:
+                parts = draw["parts"].setdefault(name, [])
+                for i in range(need):
+                    parts.append({key: np.stack([to_uint8(o[key][i].expand(3, -1, -1)) for o in own])
+                                  for key in ("I_hat", "I_obj", "I_back", "I_synth")})
     report: dict[str, Any] = {
         "data": str(root), "split": cfg.split, "clips": len(ds),
         "protocol": {"start": clips.start, "stride": clips.stride, "context": clips.context,
@@ -144,16 +171,21 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                   "stderr": "std / sqrt(clips), one clip per video in the paper's protocol"},
         "lpips_available": lpips_fn is not None, "models": {},
     }
-    for name in models:
+
+    def frame_entry(key: str) -> dict[str, Any]:
         entry: dict[str, Any] = {}
         for metric in FRAME_METRICS:
-            if values[name][metric]:
-                entry[metric] = step_summary(torch.cat(values[name][metric]).double())
-        if sharp[name]:
-            entry["sharpness"] = sharpness_summary(sharp[name], sharp_truth)
-        if "copy-last" in models and name != "copy-last" and values[name]["mse"]:
-            entry["mse_vs_copy_last"] = ratio_summary(torch.cat(values[name]["mse"]),
+            if values[key][metric]:
+                entry[metric] = step_summary(torch.cat(values[key][metric]).double())
+        if sharp[key]:
+            entry["sharpness"] = sharpness_summary(sharp[key], sharp_truth)
+        if "copy-last" in models and key != "copy-last" and values[key]["mse"]:
+            entry["mse_vs_copy_last"] = ratio_summary(torch.cat(values[key]["mse"]),
                                                       torch.cat(values["copy-last"]["mse"]))
+        return entry
+
+    for name in models:
+        entry = frame_entry(name)
         if name in objects:
             o = objects[name]
             entry["objects"] = {
@@ -171,8 +203,8 @@ def evaluate(models: dict[str, Model], root: str | Path, cfg: EvalConfig | None 
                 # How far D moved the false entities' centres from their input boxes (pixels), per step.
                 "false_entity_move_px": [list_summary(c) for c in o["false_moves"]],
             }
-        steps_copied = getattr(models[name], "fallback_steps", lambda: [])()
-        if steps_copied:  # model.fallback: never silent
-            entry["fallback_steps"] = steps_copied
+        if name in guarded:  # model.fallback: never silent, and what it hides is reported beside it
+            entry["guarded_steps"] = guarded[name]
+            entry["as_trained"] = frame_entry(as_trained_name(name))
         report["models"][name] = entry
     return report, draw

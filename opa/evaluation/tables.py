@@ -23,9 +23,38 @@ def fmt(value: float | None, digits: int) -> str:
     return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
 
+def as_trained_name(name: str) -> str:
+    """The row (and drawing) name of a guarded model's (model.fallback) own frames, without its guard."""
+    return f"{name} (as trained)"
+
+
+def scored_models(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The report's models in table order, each guarded one (model.fallback) followed by its frames as trained
+    (its entry's ``as_trained``) under :func:`as_trained_name`."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, v in report["models"].items():
+        out[name] = v
+        if v.get("as_trained"):
+            out[as_trained_name(name)] = v["as_trained"]
+    return out
+
+
+def guarded_lines(report: dict[str, Any]) -> list[str]:
+    """One line per guarded model: the steps at which its frame is the input frame (model.fallback)."""
+    lines = []
+    for n, v in report["models"].items():
+        steps = v.get("guarded_steps") or v.get("fallback_steps")  # the key of reports written before the rows
+        if steps:
+            trained = f"; {as_trained_name(n)} is its own frames there" if v.get("as_trained") else ""
+            lines.append(f"{n}: step(s) {', '.join(map(str, steps))} are the input frame, guarded "
+                         f"(model.fallback: its validation MSE there was above copy-last's){trained}")
+    return lines
+
+
 def metric_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of the Table I layout: model, metric, each step and the mean as mean ± stderr."""
-    models = report["models"]
+    """Header and rows of the Table I layout: model, metric, each step and the mean as mean ± stderr; a guarded
+    model (model.fallback) has rows as guarded under its name and as trained below them."""
+    models = scored_models(report)
     k = report["protocol"]["horizon"]
     head = ["model", "metric"] + [f"step {i + 1}" for i in range(k)] + ["mean"]
     rows = []
@@ -85,10 +114,7 @@ def format_table(report: dict[str, Any], markdown: bool = True) -> str:
     else:
         widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
         lines += ["  ".join(str(c).ljust(w) for c, w in zip(r, widths)) for r in [head] + rows]
-    for n, v in models.items():
-        if v.get("fallback_steps"):
-            lines.append(f"{n}: step(s) {', '.join(map(str, v['fallback_steps']))} are the input frame "
-                         f"(model.fallback: its validation MSE there was above copy-last's)")
+    lines += guarded_lines(report)
     obj = {n: v["objects"] for n, v in models.items() if "objects" in v}
     if obj:
         lines += ["", "Objects (matched to ground truth at the input frame, IoU >= 0.5): centre error in pixels "

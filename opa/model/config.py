@@ -43,9 +43,10 @@ class ModelConfig:
         0.1, "with clips.context > 1: an entity's partner in the context frame before lies at most this far away "
         "(image fraction); farther, or none, and it starts at rest")
     fallback: bool = option(
-        False, "do no harm: at each predicted step where the last validation's MSE was above copy-last's, the "
+        True, "do no harm: at each predicted step where the last validation's MSE was above copy-last's, the "
         "predicted frame is the input frame (boxes and masks stay D's); which steps is saved with the model, said "
-        "at every validation and in every evaluation")
+        "at every validation, by opa predict and in every evaluation, which scores the model both guarded and as "
+        "trained. A checkpoint without that record (trained before it, or with this off) guards no step")
     camera: Literal["still", "affine", "homography"] = option(
         "still", "the camera's own motion (opa.motion.camera), with clips.context >= 2: the background's global motion "
         "between the last two context frames, fitted by RANSAC (OpenCV) to the DIS flow of the pixels no entity's "

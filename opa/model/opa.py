@@ -174,11 +174,16 @@ class OPA(nn.Module):
         """
         start = self.source.observe(image, history, gt)
         outs = self.unroll(image, start.state, steps, cams=self._cams(start.hom, steps), hold=self.cfg.hold_below)
-        copied = set(self.fallback_steps()) if fallback else set()
-        for k, out in enumerate(outs, 1):
-            if k in copied:
-                out["I_hat"], out["fallback"] = image.clone(), True
-        return outs
+        return self.guard(image, outs) if fallback else outs
+
+    def guard(self, image: torch.Tensor, outs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """The rollout ``outs`` from ``image`` (``rollout(..., fallback=False)``) as model.fallback gives it: at
+        :meth:`fallback_steps` ``I_hat`` is ``image`` and ``fallback`` True, all else (D's boxes, masks) as it was.
+
+        New dicts, ``outs`` left as they are: evaluation scores both from one rollout."""
+        copied = set(self.fallback_steps())
+        return [{**out, "I_hat": image.clone(), "fallback": True} if k in copied else out
+                for k, out in enumerate(outs, 1)]
 
     @staticmethod
     def _cams(hom: torch.Tensor | None, steps: int) -> list[torch.Tensor] | None:

@@ -402,3 +402,114 @@ def test_a_longer_gap_finds_slow_motion_and_flow_size_keeps_labels_at_model_size
     store.write_manifest(big, source="test")
     fine = label_dataset(big, PseudoLabelConfig(splits=["train"], flow_size=224), log=lambda m: None)
     assert fine["quality"]["train"]["moved"]["recall"] == 1.0 and fine["quality"]["train"]["precision"] == 1.0
+
+
+# ---------------------------------------------------------------- background is not an object
+
+
+def write_plain_video(root: Path, name: str, n: int = 3) -> None:
+    """A plain grey video without ground truth: what moves is only what a patched flow says."""
+    store.write_video(root, name, [np.full((112, 112, 3), 200, np.uint8)] * n, {"split": "train", "source": "test"})
+    store.write_manifest(root, source="test")
+
+
+def patch_flow(monkeypatch, field: np.ndarray) -> None:
+    import opa.motion.pseudo_labels as pl
+    monkeypatch.setattr(pl, "flow_fn", lambda cfg: lambda a, b: field.copy())
+
+
+def test_a_region_over_max_area_is_background_and_counted(tmp_path, monkeypatch):
+    # 79 of 112 rows (70% of the frame) brighten and "move", as a lighting change looks to flow; a small
+    # square below moves on its own.
+    field = np.zeros((112, 112, 2), np.float32)
+    field[:79, :, 0] = 3.0
+    field[90:106, 40:56, 0] = -2.0
+    patch_flow(monkeypatch, field)
+    write_plain_video(tmp_path, "light")
+    msgs: list[str] = []
+    out = label_dataset(tmp_path, PseudoLabelConfig(splits=["train"], camera="still"), log=msgs.append, viz=1)
+    coco = read_json(tmp_path / "labels" / "pseudo_train.json")
+    assert len(coco["annotations"]) == 2  # one per frame pair: the square's
+    for ann in coco["annotations"]:
+        assert mask_iou(store.decode_mask(ann["segmentation"]), square_mask(112, 40, 90, 16)) > 0.6
+    assert out["splits"]["train"]["background_dropped"] == {"max_area": 2, "camera_tol": 0}
+    assert coco["info"]["background_dropped"] == {"max_area": 2, "camera_tol": 0}
+    assert sum("2 moving region(s) dropped as background: 2 over max_area 0.5" in m for m in msgs) == 1
+    # The figure shows the kept mask only: the big region is dimmed like the rest of the background.
+    fig = read_image(out["viz"][0])
+    last = 3 * (224 + 4)  # the masks panel: 112 px frames drawn at 2 x, 4 px apart, under an 18 px title
+    assert fig[18 + 2 * 40, last + 2 * 56].max() < 100 and fig[18 + 2 * 98, last + 2 * 50].min() > 150
+
+    # max_area 1: the paper's rule keeps the region as a mask.
+    kept = label_dataset(tmp_path, PseudoLabelConfig(splits=["train"], camera="still", max_area=1.0),
+                         log=lambda m: None)
+    assert kept["splits"]["train"]["annotations"] == 4
+    assert kept["splits"]["train"]["background_dropped"] == {"max_area": 0, "camera_tol": 0}
+
+
+def pan_field(size: int, hom: np.ndarray) -> np.ndarray:
+    from opa.motion.camera import motion_field
+    return motion_field(hom, size, size)
+
+
+def test_a_region_moving_as_the_fitted_camera_is_background_and_an_object_is_not():
+    from opa.motion import camera
+    from opa.motion.hulls import drop_background
+
+    # A pan of 2 px and a slight zoom: what the camera does to every pixel but the object's.
+    hom = np.array([[1.01, 0.0, 2.0], [0.0, 1.01, 0.5], [0.0, 0.0, 1.0]])
+    field = pan_field(112, hom)
+    field[60:80, 20:40] = (-1.5, 2.5)  # the object falls and slides against the pan
+    fitted = camera.fit_motion(field)
+    wall = np.array([[70, 10], [100, 10], [100, 40], [70, 40]], np.int32)  # a patch of background
+    block = np.array([[20, 60], [39, 60], [39, 79], [20, 79]], np.int32)
+    cfg = PseudoLabelConfig(camera="auto")
+    kept, dropped = drop_background([wall, block], field, fitted, cfg)
+    assert [k.tolist() for k in kept] == [block.tolist()] and dropped == {"max_area": 0, "camera_tol": 1}
+    # camera_tol 0 (off), or no fitted motion (camera: still): both stay.
+    assert len(drop_background([wall, block], field, fitted, PseudoLabelConfig(camera_tol=0))[0]) == 2
+    assert len(drop_background([wall, block], field, None, cfg)[0]) == 2
+    # A still camera (H = identity) says nothing about a region that hardly moves: a plain block whose
+    # interior flow is zero while its edges moved stays a label.
+    edges = np.zeros((112, 112, 2), np.float32)
+    edges[60:80, 20:22, 0] = edges[60:80, 38:40, 0] = 3.0
+    assert len(drop_background([block], edges, np.eye(3), cfg)[0]) == 1
+
+
+def test_camera_tol_drops_what_moves_with_the_camera_where_auto_left_the_flow_as_it_was(tmp_path, monkeypatch):
+    # The camera pans 0.7 px: under the 1.12 px bar, so camera: auto does not take it out of the frame. A nearer
+    # surface, sliding with the view a little faster (1.25 px), clears the bar all the same; the object moves
+    # against the pan.
+    field = pan_field(112, np.array([[1.0, 0.0, 0.7], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+    field[5:35, 60:105, 0] = 1.25
+    field[70:90, 15:35] = (-2.0, 1.0)
+    patch_flow(monkeypatch, field)
+    write_plain_video(tmp_path, "car")
+    msgs: list[str] = []
+    out = label_dataset(tmp_path, PseudoLabelConfig(splits=["train"]), log=msgs.append)
+    split = out["splits"]["train"]
+    assert split["camera_moved"] == 0  # auto left the flow as it was
+    assert split["annotations"] == 2 and split["background_dropped"] == {"max_area": 0, "camera_tol": 2}
+    for ann in read_json(tmp_path / "labels" / "pseudo_train.json")["annotations"]:
+        assert mask_iou(store.decode_mask(ann["segmentation"]), square_mask(112, 15, 70, 20)) > 0.6
+    assert any("2 moving as the camera does (camera_tol 0.5 px)" in m for m in msgs)
+    # The paper's rule (camera: still) fits no camera motion: the surface is a mask too.
+    still = label_dataset(tmp_path, PseudoLabelConfig(splits=["train"], camera="still"), log=lambda m: None)
+    assert still["splits"]["train"]["annotations"] == 4
+
+
+def test_everything_background_says_so(tmp_path, monkeypatch):
+    field = np.zeros((112, 112, 2), np.float32)
+    field[:, :, 1] = 2.0  # the whole frame shifts, and camera: still does not take it out
+    patch_flow(monkeypatch, field)
+    write_plain_video(tmp_path, "pan")
+    msgs: list[str] = []
+    label_dataset(tmp_path, PseudoLabelConfig(splits=["train"], camera="still"), log=msgs.append)
+    assert any("pan: no pseudo masks: its 2 moving region(s) all background" in m for m in msgs)
+
+
+@pytest.mark.parametrize("kw, name", [({"max_area": 0.0}, "max_area"), ({"max_area": 1.5}, "max_area"),
+                                      ({"camera_tol": -0.1}, "camera_tol")])
+def test_bad_background_limits_name_the_option(kw, name):
+    with pytest.raises(ValueError, match=name):
+        PseudoLabelConfig(**kw)

@@ -91,10 +91,73 @@ def test_fallback_when_no_score_passes_a_threshold():
     images, _ = squares_scene()
     with torch.no_grad():
         check_detections(seg.detect(images), 2)
-    # Without proposals either (impossible with finite outputs): one whole-image box, score 0.
+    # Without proposals either (impossible with finite outputs): one whole-image box, score 0, where
+    # max_area lets a box cover the image; else none (the whole image is background).
     empty = torch.zeros(0, 4)
-    boxes, scores = seg._select(empty, torch.zeros(0), empty, (SIZE, SIZE))
+    boxes, scores = tiny_segmenter(max_area=1.0)._select(empty, torch.zeros(0), empty, (SIZE, SIZE))
     assert boxes.tolist() == [[0.0, 0.0, SIZE, SIZE]] and scores.tolist() == [0.0]
+    boxes, scores = seg._select(empty, torch.zeros(0), empty, (SIZE, SIZE))
+    assert boxes.shape == (0, 4) and scores.shape == (0,)
+
+
+# ---- background is not an object ---------------------------------------------------------------
+
+WHOLE = [0.0, 0.0, float(SIZE), float(SIZE)]
+SMALL = [8.0, 8.0, 24.0, 24.0]  # 6% of the image
+
+
+def raw_boxes(seg: Segmenter, monkeypatch, rows: list[list[float]]) -> None:
+    """The RPN proposes ``rows`` in every image and the box head keeps them as they are (no regression)."""
+    monkeypatch.setattr(seg, "_propose", lambda enc, with_losses: ([torch.tensor(rows)] * len(enc.original_sizes), {}))
+    monkeypatch.setattr(seg.model.roi_heads.box_coder, "decode",
+                        lambda codes, boxes: torch.cat(boxes)[:, None].expand(-1, 2, 4))
+
+
+def test_detections_larger_than_max_area_are_background(monkeypatch):
+    images, _ = squares_scene()
+    for max_area, want in [(0.5, [SMALL]), (1.0, [WHOLE, SMALL])]:
+        # Every score passes, so what is kept depends on max_area alone.
+        seg = tiny_segmenter(max_area=max_area, score_thresholds=(0.0,)).eval()
+        raw_boxes(seg, monkeypatch, [WHOLE] * 3 + [SMALL] * 3)
+        with torch.no_grad():
+            dets = seg.detect(images)
+        for d in dets:
+            assert sorted(d.boxes.tolist()) == sorted(want)
+            assert d.masks.shape == (len(want), 28, 28) and d.features.shape == (len(want), 256, 14, 14)
+
+
+def test_an_image_of_background_alone_has_no_detection_and_opa_copies_it(monkeypatch):
+    from opa.model.config import GeneratorConfig, ModelConfig
+    from opa.model.entities import select_entities
+    from opa.model.opa import OPA
+
+    images, _ = squares_scene()
+    seg = tiny_segmenter().eval()
+    raw_boxes(seg, monkeypatch, [WHOLE, [0.0, 0.0, 60.0, 50.0]])  # both over half the image
+    with torch.no_grad():
+        dets = seg.detect(images)
+    for d in dets:
+        assert d.boxes.shape == (0, 4) and d.scores.shape == (0,)
+        assert d.masks.shape == (0, 28, 28) and d.features.shape == (0, 256, 14, 14)
+    assert not select_entities(dets, 3, SIZE, 14).valid.any()
+
+    # Downstream: OPA's entities are all invalid, so G copies the input frame, and training's losses are finite.
+    torch.manual_seed(0)
+    model = OPA(ModelConfig(segmenter=SegmenterConfig(**TINY), entities=2, copy_from="input",
+                            generator=GeneratorConfig(refine_background=False)), load_init=False).eval()
+    raw_boxes(model.segmenter, monkeypatch, [WHOLE])
+    frames = images[:, None].expand(-1, 3, -1, -1, -1)
+    with torch.no_grad():
+        out = model.rollout(images, 2)
+        terms, _ = model.losses(frames)
+    assert torch.equal(out[0]["I_hat"], images)
+    assert all(torch.isfinite(v).all() for v in terms.values())
+
+
+def test_max_area_outside_0_1_is_an_error():
+    for bad in (0.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="max_area"):
+            SegmenterConfig(max_area=bad)
 
 
 def test_patches_at_given_boxes_match_detect(seg):

@@ -28,8 +28,12 @@ def _panel(img: np.ndarray, title: str, scale: int) -> np.ndarray:
 
 
 def render_figure(frame_t: np.ndarray, frame_t1: np.ndarray, flow: np.ndarray, masks: list[np.ndarray],
-                  threshold_px: float, flow_title: str = "flow") -> np.ndarray:
-    """frame t | frame t+1 | flow magnitude (threshold outlined) | pseudo masks on frame t, as one RGB image."""
+                  threshold_px: float, flow_title: str = "flow", background: int = 0) -> np.ndarray:
+    """frame t | frame t+1 | flow magnitude (threshold outlined) | pseudo masks on frame t, as one RGB image.
+
+    ``masks`` are the labels kept; ``background`` counts the moving regions dropped as background (named in the
+    last panel's title, not drawn: the figure shows what the segmenter learns from).
+    """
     h, w = frame_t.shape[:2]
     scale = max(1, round(224 / max(h, w)))  # small datasets (64 px) are enlarged so the figure is legible
     mag = np.hypot(flow[..., 0], flow[..., 1])
@@ -48,7 +52,8 @@ def render_figure(frame_t: np.ndarray, frame_t1: np.ndarray, flow: np.ndarray, m
         cv2.drawContours(overlay, cs, -1, tuple(int(c) for c in PALETTE[k % len(PALETTE)]), 1)
     panels = [_panel(frame_t, "frame t", scale), _panel(frame_t1, "frame t+1", scale),
               _panel(colour, f"{flow_title} |v| (max {mag.max():.1f} px)", scale),
-              _panel(overlay, f"{len(masks)} pseudo mask(s)", scale)]
+              _panel(overlay, f"{len(masks)} pseudo mask(s)" + (f", {background} background" if background else ""),
+                     scale)]
     gap = np.full((panels[0].shape[0], 4, 3), 255, np.uint8)
     out = panels[0]
     for p in panels[1:]:
@@ -88,6 +93,7 @@ def write_viz(st: store.Store, all_partials: dict[str, list[dict[str, Any]]], cf
         a, b = st.read_frame(name, t), st.read_frame(name, t + cfg.gap)
         flow, compensated = object_flow(flow_at_model_size(a, b, cfg, get_flow()), cfg)
         masks = [store.decode_mask(ann["segmentation"]) for ann in fr["annotations"]]
-        fig = render_figure(a, b, flow, masks, cfg.threshold_px, "flow less the camera's" if compensated else "flow")
+        fig = render_figure(a, b, flow, masks, cfg.threshold_px, "flow less the camera's" if compensated else "flow",
+                            sum(fr.get("dropped", {}).values()))
         paths.append(atomic_write_bytes(out_dir / f"{split}-{name}-{t:05d}.png", encode_png(fig)))
     return paths

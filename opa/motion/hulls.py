@@ -3,8 +3,9 @@
 A frame pair's flow is computed at model size (``flow_at_model_size``) and, as
 the config says, has the camera's motion taken out (``object_flow``); its
 moving pixels become components and their convex hulls (``hulls_from_flow``,
-or movers split apart by ``frame_hulls``), rasterised at any resolution
-(``rasterize_hull``). Settings are a ``PseudoLabelConfig`` (opa.motion.pseudo_labels).
+or movers split apart by ``frame_hulls``), those that are background dropped
+(``drop_background``), rasterised at any resolution (``rasterize_hull``).
+Settings are a ``PseudoLabelConfig`` (opa.motion.pseudo_labels).
 """
 from __future__ import annotations
 
@@ -91,11 +92,62 @@ def flow_at_model_size(a: np.ndarray, b: np.ndarray, cfg: PseudoLabelConfig, flo
     return cv2.resize(f, (cfg.size, cfg.size), interpolation=cv2.INTER_AREA) * (cfg.size / fs)
 
 
-def object_flow(flow: np.ndarray, cfg: PseudoLabelConfig) -> tuple[np.ndarray, bool]:
-    """``flow`` less the camera's motion as ``cfg.camera`` says, and whether any was taken out."""
+def camera_motion(flow: np.ndarray, cfg: PseudoLabelConfig) -> np.ndarray | None:
+    """The camera's motion H (3, 3) fitted to a frame pair's flow (opa.motion.camera); None with ``camera: still``,
+    where the flow is taken to be the objects' motion alone."""
+    return None if cfg.camera == "still" else camera.fit_motion(flow)
+
+
+def object_flow(flow: np.ndarray, cfg: PseudoLabelConfig, hom: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+    """``flow`` less the camera's motion as ``cfg.camera`` says, and whether any was taken out.
+
+    ``hom``: the camera's motion when :func:`camera_motion` has fitted it already (else it is fitted here).
+    """
     if cfg.camera == "still":
         return flow, False
-    hom = camera.fit_motion(flow)
+    hom = camera.fit_motion(flow) if hom is None else hom
     if cfg.camera == "auto" and camera.corner_shift(hom, *flow.shape[:2]) <= cfg.threshold_px:
         return flow, False
     return camera.residual_flow(flow, hom), True
+
+
+BACKGROUND_LIMITS = ("max_area", "camera_tol")  # the config's limits that tell background from objects
+
+
+def moves_with_camera(mask: np.ndarray, flow: np.ndarray, cam: np.ndarray, tol: float) -> bool:
+    """Does the region ``mask`` move as the camera does: its flow within ``tol`` px of the camera's (medians over
+    its pixels), where the camera moves it by more than ``tol``?
+
+    ``flow`` is the flow as measured, ``cam`` the camera's motion field (:func:`camera.motion_field`). Under a
+    camera that barely moves there every still pixel "moves as the camera", a plain block's interior too (its
+    flow is zero while its edges move): there the camera says nothing, and the region stays.
+    """
+    c = cam[mask]
+    if float(np.median(np.linalg.norm(c, axis=1))) <= tol:
+        return False
+    return float(np.median(np.linalg.norm(flow[mask] - c, axis=1))) < tol
+
+
+def drop_background(hulls: list[np.ndarray], flow: np.ndarray, hom: np.ndarray | None, cfg: PseudoLabelConfig
+                    ) -> tuple[list[np.ndarray], dict[str, int]]:
+    """The hulls that are objects, and how many each of :data:`BACKGROUND_LIMITS` took for background.
+
+    A hull covering more than ``cfg.max_area`` of the frame is background (a camera pan or a lighting change
+    moves most of the image; no object does); one whose pixels move as the camera's motion ``hom`` does
+    (:func:`moves_with_camera`, ``cfg.camera_tol``; skipped without ``hom``) is too, also in frame pairs whose
+    flow ``camera: auto`` left as it was. ``flow`` is the flow as measured, camera's motion included, at the
+    hulls' size. Each dropped hull is counted once, under the first limit that took it.
+    """
+    h, w = flow.shape[:2]
+    dropped = dict.fromkeys(BACKGROUND_LIMITS, 0)
+    cam = camera.motion_field(hom, h, w) if hom is not None and cfg.camera_tol > 0 else None
+    kept = []
+    for hull in hulls:
+        mask = rasterize_hull(hull, h, w)
+        if mask.sum() > cfg.max_area * h * w:
+            dropped["max_area"] += 1
+        elif cam is not None and mask.any() and moves_with_camera(mask, flow, cam, cfg.camera_tol):
+            dropped["camera_tol"] += 1
+        else:
+            kept.append(hull)
+    return kept, dropped

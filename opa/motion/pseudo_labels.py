@@ -53,6 +53,18 @@ on the same flow too (``paper_rule``). Moved objects, precision / recall,
 0.475 / 0.167 -> 0.913 / 0.489; the quickstart's hard-look training split
 0.387 / 0.166 -> 0.904 / 0.598 (the set its settings were chosen on).
 
+Background is not an object (beyond the paper, whose camera was still): a
+moving region over ``max_area`` (0.5) of the frame is a camera pan or a
+lighting change, and one whose flow the fitted camera motion explains
+(median |flow - camera flow| under ``camera_tol``, 0.5 px, where the camera
+moves it by more than that) moves as the camera does; both are dropped, also
+where ``camera: auto`` left the flow as it was, and counted per limit. On the
+simulator's still-camera video neither changes a label (6 hard-look videos:
+the same 40 masks, bit for bit); on a panning one (6 videos, 58 masks) the
+camera rule drops one, a block at rest; on a hand-held car recording
+(carphone, 105 pairs) 5 of 131, a 58% hull over the person and the seat
+among them.
+
 This module holds the settings and labels a dataset (COCO files, resumable);
 the rule itself is in opa.motion.hulls, the scoring against ground truth in
 opa.motion.quality and the figures in opa.motion.figures.
@@ -73,7 +85,8 @@ from opa.data.clips import resize_frame
 from opa.io import atomic_write_json, read_json
 from opa.motion.figures import write_viz
 from opa.motion.flow import FlowConfig, FlowFn, flow_fn, raft_weights_path
-from opa.motion.hulls import flow_at_model_size, frame_hulls, hulls_from_flow, object_flow, rasterize_hull, xywh
+from opa.motion.hulls import (BACKGROUND_LIMITS, camera_motion, drop_background, flow_at_model_size, frame_hulls,
+                              hulls_from_flow, object_flow, rasterize_hull, xywh)
 from opa.motion.quality import split_quality
 from opa.motion.split import SplitConfig
 
@@ -102,6 +115,12 @@ class PseudoLabelConfig:
         "auto", "still: flow is the objects' motion (the paper); moving: the background's global motion (a RANSAC "
         "homography of the flow, opa.motion.camera) is taken out of the flow before the threshold; auto: taken out of "
         "a frame pair's flow where it moves an image corner by more than the threshold")
+    max_area: float = option(0.5, "a mask covering more than this fraction of the image is background (a camera pan "
+                                  "or a lighting change), not an object, and is dropped")
+    camera_tol: float = option(0.5, "px at size; a mask whose flow the fitted camera motion explains (median "
+                                    "|flow - camera flow| over its pixels under this, where the camera moves it by "
+                                    "more) moves as the camera does: background, dropped, also where camera: auto "
+                                    "left the flow as it was; 0: off (camera: still fits no camera motion)")
     split: Literal["none", "motion"] = option("motion", "none: the paper's rule, one mask per moving component; "
                                                         "motion: touching movers separated (opa.motion.split)")
     motion_split: SplitConfig = field(default_factory=SplitConfig,
@@ -114,6 +133,10 @@ class PseudoLabelConfig:
             raise ValueError(f"size must be >= 8, got {self.size}")
         if self.threshold <= 0 or self.min_area < 0:
             raise ValueError(f"threshold must be > 0 and min_area >= 0, got {self.threshold}, {self.min_area}")
+        if not 0 < self.max_area <= 1:
+            raise ValueError(f"max_area must be in (0, 1] (a fraction of the image), got {self.max_area}")
+        if self.camera_tol < 0:
+            raise ValueError(f"camera_tol must be >= 0 px (0: off), got {self.camera_tol}")
         if self.camera not in ("still", "moving", "auto"):
             raise ValueError(f"camera must be still, moving or auto, got {self.camera!r}")
         if self.split not in ("none", "motion"):
@@ -157,33 +180,41 @@ def label_video(st: store.Store, rec: store.VideoRecord, cfg: PseudoLabelConfig,
 
     Forward flow lives on frame t's pixels, so its hulls are masks of frame t.
     Returns the per-video partial result: per frame the hulls at model
-    resolution and the annotations (RLE, area, box) at stored resolution.
+    resolution, the annotations (RLE, area, box) at stored resolution and
+    the hulls dropped as background (``dropped``, per limit).
     """
     size = cfg.size
     scale = (rec.width / size, rec.height / size)
     frames: list[dict[str, Any]] = []
     flow_s, moved = 0.0, 0
+    dropped = dict.fromkeys(BACKGROUND_LIMITS, 0)
     stored = [st.read_frame(rec.name, t) for t in range(rec.num_frames)]
     for t in range(pairs_of(rec.num_frames, cfg)):
         cur = resize_frame(stored[t], size)
         t0 = time.perf_counter()
-        f, compensated = object_flow(flow_at_model_size(stored[t], stored[t + cfg.gap], cfg, flow), cfg)
+        raw = flow_at_model_size(stored[t], stored[t + cfg.gap], cfg, flow)
+        hom = camera_motion(raw, cfg)
+        f, compensated = object_flow(raw, cfg, hom)
         flow_s += time.perf_counter() - t0
         moved += compensated
-        hulls = frame_hulls(f, cur, cfg)
+        hulls, gone = drop_background(frame_hulls(f, cur, cfg), raw, hom, cfg)
+        for k, n in gone.items():
+            dropped[k] += n
         anns = []
         for hull in hulls:
             mask = rasterize_hull(hull, rec.height, rec.width, scale)
             box = xywh(mask)
             if box is not None:
                 anns.append({"segmentation": store.encode_mask(mask), "area": int(mask.sum()), "bbox": box})
-        entry = {"frame": t, "hulls": [h.tolist() for h in hulls], "annotations": anns}
-        if cfg.split != "none":  # kept so the quality report compares both rules on the same flow
-            entry["paper_hulls"] = [h.tolist() for h in hulls_from_flow(f, cfg.threshold_px, cfg.min_area_px,
-                                                                        cfg.connectivity)]
+        entry = {"frame": t, "hulls": [h.tolist() for h in hulls], "annotations": anns, "dropped": gone}
+        if cfg.split != "none":  # kept so the quality report compares both rules on the same flow (and limits)
+            paper, _ = drop_background(hulls_from_flow(f, cfg.threshold_px, cfg.min_area_px, cfg.connectivity),
+                                       raw, hom, cfg)
+            entry["paper_hulls"] = [h.tolist() for h in paper]
         frames.append(entry)
     return {"video": rec.name, "config": _fingerprint(cfg), "width": rec.width, "height": rec.height,
-            "frames": frames, "pairs": len(frames), "flow_seconds": flow_s, "camera_moved": moved}
+            "frames": frames, "pairs": len(frames), "flow_seconds": flow_s, "camera_moved": moved,
+            "dropped": dropped}
 
 
 def coco_from_partials(st: store.Store, partials: list[dict[str, Any]]) -> dict[str, Any]:
@@ -203,9 +234,23 @@ def coco_from_partials(st: store.Store, partials: list[dict[str, Any]]) -> dict[
                 annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": CATEGORY["id"],
                                     "segmentation": ann["segmentation"], "area": ann["area"], "bbox": ann["bbox"],
                                     "iscrowd": 0})
+    # What the labels left out as background, per limit: a reader of the file sees why a big mover has no mask.
+    dropped = {k: sum(p.get("dropped", {}).get(k, 0) for p in partials) for k in BACKGROUND_LIMITS}
+    # How often the camera moved (camera: auto took its motion out): training reads it to model the camera.
+    camera_moved = {"pairs": sum(p.get("camera_moved", 0) for p in partials), "of": sum(p["pairs"] for p in partials)}
     return {"info": {"description": "opa pseudo ground truth from optical flow (paper: Instance Segmentation)",
-                     "rule": partials[0]["config"] if partials else None},
+                     "rule": partials[0]["config"] if partials else None, "background_dropped": dropped,
+                     "camera_moved": camera_moved},
             "images": images, "annotations": annotations, "categories": [dict(CATEGORY)]}
+
+
+def camera_moved_share(coco: dict[str, Any]) -> float | None:
+    """The share of a split's frame pairs in which the camera moved (its motion was taken out of the flow), from
+    its pseudo-label file; None for files written before it was recorded, or with no pairs."""
+    moved = coco.get("info", {}).get("camera_moved")
+    if not moved or not moved.get("of"):
+        return None
+    return moved["pairs"] / moved["of"]
 
 
 def _read_partial(path: Path) -> dict[str, Any] | None:
@@ -238,7 +283,10 @@ def _label_split(st: store.Store, split: str, cfg: PseudoLabelConfig, get_flow: 
             pairs += part["pairs"]
             flow_s += part["flow_seconds"]
             if not any(fr["annotations"] for fr in part["frames"]):
-                log(f"{rec.name}: no motion above {cfg.threshold_px:.2f} px at {cfg.size} px; no pseudo masks")
+                background = sum(part["dropped"].values())
+                log(f"{rec.name}: no pseudo masks: " + (
+                    f"its {background} moving region(s) all background (max_area, camera_tol)" if background else
+                    f"no motion above {cfg.threshold_px:.2f} px at {cfg.size} px"))
             bar.set_postfix(pairs_per_s=f"{pairs / max(time.perf_counter() - start, 1e-9):.1f}")
         partials.append(part)
     bar.close()
@@ -250,8 +298,13 @@ def _label_split(st: store.Store, split: str, cfg: PseudoLabelConfig, get_flow: 
     if moved:
         log(f"{split}: the camera's motion taken out of the flow of {moved} of "
             f"{sum(p['pairs'] for p in partials)} frame pairs (camera: {cfg.camera})")
+    dropped = {k: sum(p.get("dropped", {}).get(k, 0) for p in partials) for k in BACKGROUND_LIMITS}
+    if any(dropped.values()):
+        log(f"{split}: {sum(dropped.values())} moving region(s) dropped as background: {dropped['max_area']} over "
+            f"max_area {cfg.max_area:g} of the image, {dropped['camera_tol']} moving as the camera does "
+            f"(camera_tol {cfg.camera_tol:g} px)")
     return partials, {"videos": len(recs), "labelled": labelled, "resumed": resumed, "pairs": pairs,
-                      "flow_seconds": flow_s, "camera_moved": moved}
+                      "flow_seconds": flow_s, "camera_moved": moved, "background_dropped": dropped}
 
 
 def label_dataset(root: str | Path, cfg: PseudoLabelConfig | None = None, log: Callable[[str], None] = print,
@@ -261,10 +314,12 @@ def label_dataset(root: str | Path, cfg: PseudoLabelConfig | None = None, log: C
     Writes ``labels/pseudo_<split>.json`` (COCO), ``labels/quality_<split>.json``
     where ground-truth masks exist, ``labels/pseudo_label.yaml`` and ``viz``
     figures. Resumable: finished videos are skipped. Returns per split the
-    counts (``splits``), quality (``quality``: None without ground-truth
-    masks), ``viz`` paths, and timings: ``seconds`` in all, ``flow_seconds``
-    in optical flow, ``quality_seconds`` comparing with ground truth, for the
-    ``pairs`` frame pairs labelled by this run.
+    counts (``splits``; ``background_dropped``: the masks each background
+    limit dropped, also in the COCO file's ``info``), quality (``quality``:
+    None without ground-truth masks), ``viz`` paths, and timings:
+    ``seconds`` in all, ``flow_seconds`` in optical flow, ``quality_seconds``
+    comparing with ground truth, for the ``pairs`` frame pairs labelled by
+    this run.
     """
     cfg = cfg or PseudoLabelConfig()
     st = store.Store(root)

@@ -19,7 +19,7 @@ from scipy.optimize import linear_sum_assignment
 
 from opa.data import store
 from opa.data.clips import resize_frame
-from opa.motion.hulls import frame_hulls, hulls_from_flow, rasterize_hull
+from opa.motion.hulls import drop_background, frame_hulls, hulls_from_flow, rasterize_hull
 
 if TYPE_CHECKING:
     from opa.motion.pseudo_labels import PseudoLabelConfig
@@ -111,11 +111,11 @@ def perfect_motion_masks(gt: list[np.ndarray], is_moved: list[bool], cfg: Pseudo
     resolution, ``frame`` frame t (stored resolution; needed by ``--split
     motion``, whose colour cue reads it; its affine cue has only this
     constant flow, so there its bound is the paper rule's).
-    Their components, minimum area and hulls at model resolution, as the
-    rule treats flow. These are the masks exactly right flow would give, a
-    ceiling in practice (not a strict bound: a flow error can split a moving
-    group by luck): the gap to the flow-based masks is the flow's, what
-    remains is the rule's (touching objects that move together).
+    Their components, minimum area, hulls and ``max_area`` at model
+    resolution, as the rule treats flow. These are the masks exactly right
+    flow would give, a ceiling in practice (not a strict bound: a flow error
+    can split a moving group by luck): the gap to the flow-based masks is the
+    flow's, what remains is the rule's (touching objects that move together).
     """
     h, w = gt[0].shape
     moving = np.zeros((cfg.size, cfg.size), bool)
@@ -128,6 +128,7 @@ def perfect_motion_masks(gt: list[np.ndarray], is_moved: list[bool], cfg: Pseudo
         hulls = hulls_from_flow(flow, cfg.threshold_px, cfg.min_area_px, cfg.connectivity)
     else:
         hulls = frame_hulls(flow, resize_frame(frame, cfg.size), cfg)
+    hulls, _ = drop_background(hulls, flow, None, cfg)  # the labels' max_area holds for the ceiling too
     return [rasterize_hull(hull, h, w, (w / cfg.size, h / cfg.size)) for hull in hulls]
 
 

@@ -11,7 +11,7 @@ training the prediction losses flow back into it through ``f_seg`` and ``m_seg``
 Public interface (everything else here is private)::
 
     seg = build_segmenter(SegmenterConfig())
-    dets = seg.detect(images)                 # list[Detections], one per image, >= 1 each
+    dets = seg.detect(images)                 # list[Detections], one per image, >= 1 each unless all background
     dets = seg.detect_targets(images)         # the same, no gradient, BatchNorm statistics untouched
     f, m = seg.patches(images, boxes)         # p_seg at given boxes (future frames, GT boxes)
     losses = seg.losses(images, targets)      # {"L_cls", "L_box", "L_mask", "L_obj", "L_reg", "L_seg"}
@@ -120,6 +120,9 @@ class SegmenterConfig:
     score_thresholds: tuple[float, ...] = option(
         (0.7, 0.5, 0.3, 0.05, 0.0), "score thresholds tried in turn until an image has a detection (authors' fallback)")
     nms_thresh: float = option(0.5, "IoU threshold of the detections' non-maximum suppression")
+    max_area: float = option(
+        0.5, "a detection whose box covers more than this fraction of the image is background (a camera's pan, "
+             "the whole scene), never kept; an image with nothing smaller has no detection. 1: keep every box")
 
     def __post_init__(self) -> None:
         if self.image_size < 32:
@@ -143,6 +146,8 @@ class SegmenterConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0.0 < self.nms_thresh <= 1.0:
             raise ValueError(f"nms_thresh must be in (0, 1], got {self.nms_thresh}")
+        if not 0.0 < self.max_area <= 1.0:
+            raise ValueError(f"max_area must be in (0, 1] (a fraction of the image), got {self.max_area}")
 
 
 @dataclass
@@ -200,14 +205,18 @@ class Segmenter(nn.Module):
         return self.detect(images)
 
     def detect(self, images: Tensor | Sequence[Tensor]) -> list[Detections]:
-        """``x_seg`` and ``p_seg = (f_seg, m_seg)`` of the objects in each image; at least one per image.
+        """``x_seg`` and ``p_seg = (f_seg, m_seg)`` of the objects in each image; at least one per image
+        where anything smaller than ``max_area`` of it is found.
 
-        images: RGB float in [0, 1], (B, 3, H, W). Scores are thresholded at the first of
+        images: RGB float in [0, 1], (B, 3, H, W). Boxes covering more than ``max_area`` of the
+        image are background and dropped first. Scores are thresholded at the first of
         ``score_thresholds`` that leaves a detection (the authors' 0.7, 0.5, 0.3, 0.05, 0.0),
         then NMS at ``nms_thresh`` and the best ``detections_per_image``. Should the box
-        head leave no box at all (all regressed to nothing), the RPN's proposals themselves
-        are used, scored by the box head; with no proposals either, one whole-image box
-        with score 0. Gradients flow from ``masks`` and ``features`` into the backbone.
+        head leave no box at all (all regressed to nothing or to background), the RPN's
+        proposals no larger than ``max_area`` are used, scored by the box head; with none of
+        those either, one whole-image box with score 0 where ``max_area`` is 1, else no
+        detection (OPA's entities are then all invalid, as below ``model.min_score``, and G
+        copies the frame). Gradients flow from ``masks`` and ``features`` into the backbone.
         """
         enc = self._encode(images)
         proposals, _ = self._propose(enc, with_losses=False)
@@ -354,23 +363,31 @@ class Segmenter(nn.Module):
         ]
 
     def _select(self, boxes: Tensor, scores: Tensor, proposals: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
-        """The score-threshold fallback of one image; never returns zero boxes."""
+        """The score-threshold fallback of one image over the boxes no larger than ``max_area`` of it; zero boxes
+        only where every box and proposal is larger (the image is background)."""
         cfg = self.cfg
+        h, w = size
+        limit = cfg.max_area * h * w
         boxes = box_ops.clip_boxes_to_image(boxes, size)
         valid = box_ops.remove_small_boxes(boxes, min_size=1e-2)
+        # Before the thresholds and NMS: a background box must neither win the fallback nor suppress an object.
+        valid = valid[box_ops.box_area(boxes[valid]) <= limit]
         for threshold in cfg.score_thresholds:
             idx = valid[scores[valid] > threshold]
             if idx.numel():
                 keep = idx[box_ops.nms(boxes[idx], scores[idx].detach(), cfg.nms_thresh)][: cfg.detections_per_image]
                 return boxes[keep], scores[keep]
-        # Every regressed box is empty or scored at/below the last threshold: take the
+        # Every regressed box is empty, background or scored at/below the last threshold: take the
         # RPN's own boxes instead, ranked by the box head's score.
-        if proposals.numel():
-            keep = box_ops.nms(proposals, scores.detach(), cfg.nms_thresh)[: cfg.detections_per_image]
+        small = torch.nonzero(box_ops.box_area(proposals.reshape(-1, 4)) <= limit).flatten()
+        if small.numel():
+            keep = small[box_ops.nms(proposals[small], scores[small].detach(), cfg.nms_thresh)]
+            keep = keep[: cfg.detections_per_image]
             return proposals[keep], scores[keep]
-        # No proposals at all (cannot happen with finite outputs): the whole image, score 0.
-        h, w = size
-        return boxes.new_tensor([[0.0, 0.0, float(w), float(h)]]), scores.new_zeros(1)
+        # No proposals (cannot happen with finite outputs): the whole image, score 0, unless that is background.
+        if h * w <= limit:
+            return boxes.new_tensor([[0.0, 0.0, float(w), float(h)]]), scores.new_zeros(1)
+        return boxes.new_zeros(0, 4), scores[:0]
 
     def _mask_patches(self, enc: _Encoded, boxes: list[Tensor]) -> tuple[Tensor, Tensor]:
         """f_seg = mask RoIAlign of the FPN features; m_seg = sigmoid of the mask head's class-1 logits."""

@@ -18,8 +18,9 @@ video), and the second test set the ``unseen`` look, whose textures, lights and
 camera poses the hard look never draws: the number that says whether a model
 works on videos unlike its training set.
 
-Every training stage is bounded in wall time (``*_minutes``), so the total is
-predictable on a 2-core CPU. The defaults are read from the presets shipped in the
+Every training stage is bounded by steps (``pretrain.steps``, ``*_steps``), so one
+seed gives the same models on a machine kind, and by a time bound as a safety net
+(``*_minutes``) that says when it stops a stage early on a slower machine. The defaults are read from the presets shipped in the
 package: ``configs/quickstart.yaml`` (a file to copy and edit, ``--config``), which
 builds on ``configs/pretrain-seg-cpu.yaml``, and ``configs/cpu.yaml`` for the training.
 """
@@ -69,13 +70,18 @@ class QuickstartConfig:
     pretrain: PretrainSegConfig = field(default_factory=_section(PretrainSegConfig, "pretrain"))
     train: TrainConfig = field(default_factory=_train_defaults)
     evaluate: EvalConfig = field(default_factory=_section(EvalConfig, "evaluate"))
-    opa_minutes: float = option(_QS["opa_minutes"], "wall-time budget of OPA's joint training")
-    oracle_minutes: float = option(_QS["oracle_minutes"], "wall-time budget of opa-oracle")
-    # Not OPA's 7 minutes: three baselines at 7 minutes would add 18 to a total measured at 24-27 minutes on a
-    # 2-core CPU, past the 30. They get equal smaller budgets instead (quickstart.yaml: 1 minute each, simvp's
-    # adding about 1 to the total).
-    nofactor_minutes: float = option(_QS["nofactor_minutes"], "wall-time budget of nofactor and of nofactor-gt each")
-    simvp_minutes: float = option(_QS["simvp_minutes"], "wall-time budget of simvp (as nofactor's: OPA's would not fit the 30 minutes)")
+    # Steps, not minutes, are the budgets, so one seed gives one set of models and scores on a machine kind: what
+    # 7, 3, 1 and 1 minutes bought a 2-core CPU without bfloat16 units (docs/results.md, "Training bounded by steps").
+    # Not OPA's budget for the baselines: three at OPA's would add 18 minutes to a total of about 23, past the 30.
+    opa_steps: int = option(_QS["opa_steps"], "training steps of OPA")
+    oracle_steps: int = option(_QS["oracle_steps"], "training steps of opa-oracle")
+    nofactor_steps: int = option(_QS["nofactor_steps"], "training steps of nofactor and of nofactor-gt each")
+    simvp_steps: int = option(_QS["simvp_steps"], "training steps of simvp")
+    # Safety nets for a slower machine: each stops its training there, says so and records it (run.json cut_short).
+    opa_minutes: float = option(_QS["opa_minutes"], "most minutes OPA's training may take")
+    oracle_minutes: float = option(_QS["oracle_minutes"], "most minutes opa-oracle's training may take")
+    nofactor_minutes: float = option(_QS["nofactor_minutes"], "most minutes nofactor's (and nofactor-gt's) may take")
+    simvp_minutes: float = option(_QS["simvp_minutes"], "most minutes simvp's training may take")
     baselines: str = option(_QS["baselines"], "baselines trained beside OPA (comma-separated)")
     ceilings: str = option(_QS["ceilings"], "ceilings scored beside them (they read the true future: "
                                                     "what moving object pixels could buy at best; empty: none)")
@@ -83,9 +89,9 @@ class QuickstartConfig:
 
 
 def _stage(log: Callable[[str], None], i: int, n: int, name: str, t0: float, bounded_left: float = 0.0) -> None:
-    """One line per stage: its number, what it does, the minutes spent and, while any remain, the time bounds
-    of the stages from this one on (pre-training and each training; the rest took ~3.5 min here)."""
-    left = f"; time-bounded stages from here: {bounded_left:g} min" if bounded_left > 0 else ""
+    """One line per stage: its number, what it does, the minutes spent and, while any remain, the safety time
+    bounds of the stages from this one on (pre-training and each training; the rest took ~3.5 min here)."""
+    left = f"; the time bounds of the stages from here: {bounded_left:g} min" if bounded_left > 0 else ""
     log(f"[{i}/{n}] {name} (at {(time.perf_counter() - t0) / 60:.1f} min{left})")
 
 
@@ -138,6 +144,8 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
 
     minutes = {"opa": cfg.opa_minutes, "opa-oracle": cfg.oracle_minutes,
                "nofactor": cfg.nofactor_minutes, "nofactor-gt": cfg.nofactor_minutes, "simvp": cfg.simvp_minutes}
+    steps_of = {"opa": cfg.opa_steps, "opa-oracle": cfg.oracle_steps,
+                "nofactor": cfg.nofactor_steps, "nofactor-gt": cfg.nofactor_steps, "simvp": cfg.simvp_steps}
     train_left = [sum(minutes[m] for m in methods[i:]) for i in range(len(methods))]
     bounded = (cfg.pretrain.max_minutes or 0.0) + train_left[0]
 
@@ -164,12 +172,13 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
     trained_now = False
     for i, method in enumerate(methods):
         run = runs / method
-        _stage(log, 4 + i, n_stages, f"train {method} ({minutes[method]:g} min) -> {run}", t0, train_left[i])
+        _stage(log, 4 + i, n_stages, f"train {method} ({steps_of[method]} steps, stopped at {minutes[method]:g} min "
+               f"if not done) -> {run}", t0, train_left[i])
         info = read_json(run / "run.json") if (run / "run.json").is_file() else {}
         if info.get("finished"):
             log(f"{run}: done already")
             continue
-        tcfg = replace(cfg.train, method=method, max_minutes=minutes[method])
+        tcfg = replace(cfg.train, method=method, max_steps=steps_of[method], max_minutes=minutes[method])
         resume = (run / "checkpoints" / "last.ckpt").is_file()
         seg = seg_out / "segmenter.pt" if method in ("opa", "opa-oracle") else None
         timed(f"train_{method}", lambda: train(data, run, tcfg, segmenter=seg, resume=resume, log=log))

@@ -203,3 +203,28 @@ def test_for_the_oracle_a_block_at_rest_under_a_panning_camera_is_at_rest_for_d(
     true = gt["boxes"][0, 2]
     centre = (true[:, :2] + true[:, 2:]) / 2 / size
     assert torch.allclose(boxes_moving[0, :, :2], centre, atol=0.5 / size)
+
+
+def test_where_the_pseudo_labels_saw_the_camera_move_training_models_it_by_itself():
+    from dataclasses import replace
+
+    from opa import config as config_lib
+    from opa.motion.pseudo_labels import camera_moved_share
+    from opa.training.config import TrainConfig, resolve_camera
+
+    cpu = config_lib.load(TrainConfig, config_lib.PRESETS / "cpu.yaml")
+    share = camera_moved_share({"info": {"camera_moved": {"pairs": 9, "of": 12}}})
+    assert share == 0.75 and camera_moved_share({"info": {}}) is None  # labels from before it was recorded
+    cfg, said = resolve_camera(cpu, share)
+    assert cfg.model.camera == "homography" and cfg.model.dynamics.velocity
+    assert cfg.clips.context == cfg.val_clips.context == 2
+    # Validation predicts the same frames as before: one frame more before the input, the start moved back.
+    assert cfg.val_clips.start == cpu.val_clips.start - cpu.val_clips.stride
+    assert "75%" in said and "model.camera=homography" in said
+    # A camera seldom moving, the option off, or another method: as configured, nothing said.
+    for args in ((cpu, 0.2), (replace(cpu, camera_auto=None), 0.75), (replace(cpu, method="simvp"), 0.75)):
+        assert resolve_camera(*args) == (args[0], None)
+    # Where the camera model cannot be used, one line says why and the config is kept.
+    movers = config_lib.load(TrainConfig, config_lib.PRESETS / "cpu-context2.yaml")
+    kept, why = resolve_camera(movers, 0.75)
+    assert kept == movers and "not used" in why and "model.movers" in why

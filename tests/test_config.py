@@ -95,8 +95,11 @@ def test_shipped_run_configs_load_with_what_they_promise(name):
     if name == "paper.yaml":  # the paper's joint schedule, ResNet-50-FPN from COCO
         assert cfg.schedule == "joint" and cfg.model.segmenter.backbone == "resnet50"
     if name == "cpu.yaml":
-        assert cfg.schedule == "staged" and cfg.precision == "auto" and cfg.max_minutes == 15
-    if name == "quickstart.yaml":  # every stage has a wall-time bound, pre-training included
+        # Steps are the budget; the minutes only a safety net above what the steps take there.
+        assert cfg.schedule == "staged" and cfg.precision == "auto" and cfg.max_steps > 0 and cfg.max_minutes
+    if name == "quickstart.yaml":  # every stage bounded by steps, with a wall-time safety net, pre-training included
+        assert cfg.pretrain.schedule == "steps" and min(cfg.opa_steps, cfg.oracle_steps, cfg.nofactor_steps,
+                                                        cfg.simvp_steps) > 0
         assert cfg.pretrain.max_minutes and cfg.opa_minutes and cfg.oracle_minutes and cfg.nofactor_minutes
         assert cfg.simvp_minutes == cfg.nofactor_minutes and "simvp" in cfg.baselines  # equal baseline budgets
 

@@ -92,7 +92,7 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
 
     out = tmp_path / "seg"
     cfg = _cfg(rounds=2, viz=0, self_train=SelfTrainConfig(score=0.01, overlap=1.0, every=2, steps=2),
-               curve_every=2, curve_frames=3, precision="32-true", eval_frames=5)
+               curve_every=2, curve_frames=3, precision="32-true", eval_frames=5, curve_data=str(tiny_labels))
     report = pretrain_segmenter(tiny_labels, out, cfg, log=lambda m: None)
     ev = json.loads((out / "eval.json").read_text())
     assert [e["round"] for e in ev["rounds"]] == [1, 2] and [e["steps"] for e in ev["rounds"]] == [4, 2]
@@ -111,6 +111,8 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
     curve = json.loads((out / "round1" / "ap_curve.json").read_text())
     assert [p["step"] for p in curve["points"]] == [2, 4] and curve["frames"] == 3
     assert all(0 <= p["all"] <= 1 and p["seconds"] > 0 for p in curve["points"])
+    # curve_data: another set scored alike (here the same one, so the same AP) and named in the file.
+    assert all(p["other"] == p["all"] for p in curve["points"]) and curve["other"] == str(tiny_labels)
 
     messages = []  # finished rounds are not trained again
     pretrain_segmenter(tiny_labels, out, cfg, log=messages.append)

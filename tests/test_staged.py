@@ -435,3 +435,26 @@ def test_motion_starts_read_the_cache_random_starts_read(tiny_labels, segmenter_
     clips = ClipConfig(size=64, start=0, stride=1, context=1, horizon=2)
     key = lambda c: cache_mod.cache_key(model, tiny_labels / "manifest.json", CacheConfig(every=1), {"train": [c]})
     assert key(replace(clips, starts="motion", motion_floor=0.5)) == key(replace(clips, starts="random"))
+
+
+def test_steps_bound_a_staged_run_so_a_seed_names_one_model(tiny_labels, segmenter_run, tmp_path):
+    # A time share for the cache and a time bound that never binds: with max_steps both are ignored but as a net.
+    cfg = _cfg("max_steps=4", "max_minutes=30", "staged.share=1.0", "staged.epoch_steps=2",
+               "staged.cache.max_share=0.0", "optim.anneal=0.5", "log_images=0")
+    for run in ("a", "b"):
+        train(tiny_labels, tmp_path / run, cfg, segmenter=segmenter_run, log=QUIET)
+    info = read_json(tmp_path / "a" / "run.json")
+    assert info["steps"] == 4 and "cut_short" not in info
+    assert info["cache"]["complete"]  # cached whole: a share of the time bound would make the data depend on speed
+    a = load_checkpoint(tmp_path / "a" / "checkpoints" / "last.ckpt").state_dict()
+    b = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.ckpt").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_time_bound_that_stops_a_stepped_run_says_so_and_records_where(tiny_labels, segmenter_run, tmp_path):
+    messages: list[str] = []
+    cfg = _cfg("max_steps=100000", "max_minutes=0.001", "staged.epoch_steps=2", "log_images=0")
+    train(tiny_labels, tmp_path / "run", cfg, segmenter=segmenter_run, log=messages.append)
+    info = read_json(tmp_path / "run" / "run.json")
+    assert info["finished"] and info["cut_short"] == {"step": info["steps"], "of": 100000}
+    assert any("stopped training at step" in m and "max_steps 100000" in m for m in messages)

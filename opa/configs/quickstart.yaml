@@ -20,14 +20,19 @@ pretrain:
   eval_every: 2
   curve_every: 0
   self_train: {every: 4, steps: 70}
-# OPA and the baselines: configs/cpu.yaml's training (opa/quickstart.py reads that file), on the CPU, with the
-# wall-time budgets below in place of its max_minutes. Its pretrain section is not used: the segmenter is
-# pre-trained above and handed to every model that has one.
+# OPA and the baselines: configs/cpu.yaml's training (opa/quickstart.py reads that file), on the CPU, bounded by the
+# steps below: what 7, 3, 1 and 1 minutes bought a 2-core CPU without bfloat16 units, so one seed gives one set of
+# models (docs/results.md, "Training bounded by steps"). The minutes are safety nets for a slower machine (said and
+# recorded when they stop a training). Its pretrain section is not used: the segmenter is pre-trained above.
 train: {accelerator: cpu, max_minutes: null}
-opa_minutes: 7.0
-oracle_minutes: 3.0
-nofactor_minutes: 1.0
-simvp_minutes: 1.0
+opa_steps: 640
+oracle_steps: 320
+nofactor_steps: 500
+simvp_steps: 210
+opa_minutes: 12.0
+oracle_minutes: 6.0
+nofactor_minutes: 2.5
+simvp_minutes: 2.5
 baselines: opa-oracle,nofactor,nofactor-gt,simvp
 # Scored, not trained: they read the true future, to say what moving object pixels could buy at best.
 ceilings: gt-shift,gt-shift-fill

@@ -17,8 +17,8 @@ from opa import config as config_lib
 from opa.training.checkpoint import checkpoint_of, load_run, run_dir_of
 from opa.baselines.ceilings import CEILINGS
 from opa.evaluation.figures import write_figures
-from opa.evaluation.loop import CopyLast, EvalConfig, evaluate
-from opa.evaluation.tables import finite_or_none, format_table
+from opa.evaluation.loop import CopyLast, EvalConfig, evaluate, guarded_steps
+from opa.evaluation.tables import as_trained_name, finite_or_none, format_table
 from opa.io import atomic_write_json, atomic_write_text
 from opa.training.config import METHODS
 from opa.viz import write_index
@@ -86,10 +86,20 @@ def evaluate_run(data: str | Path, checkpoint: str | Path, baselines: list[str],
             n += 1
         models[key], sources[key] = model, str(ckpt)
         log(f"{key}: {ckpt}")
-        if trained.clips.context > cfg.clips.context:
+        guarded = [k for k in guarded_steps(model) if k <= cfg.clips.horizon]
+        if guarded:
+            log(f"{key}: model.fallback guards step(s) {', '.join(map(str, guarded))} (the input frame there); "
+                f"its own frames are scored too, as {as_trained_name(key)}")
+        camera = getattr(getattr(model, "cfg", None), "camera", "still")
+        c, start = trained.clips.context, cfg.clips.start - (trained.clips.context - cfg.clips.context) * cfg.clips.stride
+        if name == "__main__" and camera != "still" and c > cfg.clips.context and start >= 0:
+            # A camera model sees the camera only between its context frames: it is scored as it predicts, on the
+            # same predicted frames (every model's clips then hold the frames before the input too).
+            log(f"{key}: model.camera {camera} learnt from {c} context frames: clips read {c}, from frame {start}, "
+                f"so the input and predicted frames are those of --start {cfg.clips.start}")
+            cfg = replace(cfg, clips=replace(cfg.clips, context=c, start=start))
+        elif c > cfg.clips.context:
             # Not an error: one input frame is the paper's protocol, and scoring a model on it is a fair question.
-            c, start = trained.clips.context, cfg.clips.start - (trained.clips.context - 1) * cfg.clips.stride
-            camera = getattr(getattr(model, "cfg", None), "camera", "still")
             lost = "" if cfg.clips.context > 1 or not hasattr(model, "dynamics") else "; its entities start at rest" + (
                 f" and its model.camera {camera} predicts as if the camera stood still" if camera != "still" else "")
             hint = (f"give --start {start} clips.context={c} for the same predicted frames" if start >= 0

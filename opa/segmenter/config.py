@@ -75,6 +75,8 @@ class PretrainSegConfig(RunConfig):
     curve_every: int = option(0, "every this many steps, mask AP50 on curve_frames eval frames into OUT/ap_curve.json "
                                  "(AP against steps and minutes, to choose a step budget); 0: off")
     curve_frames: int = option(100, "eval-split frames (evenly spaced) scored for the AP curve")
+    curve_data: str | None = option(
+        None, "another data set (a look training never sees) whose eval split the AP curve scores too, as 'other'")
 
     def __post_init__(self) -> None:
         if self.eval_frames < 0:

@@ -111,10 +111,11 @@ class APCurve(L.Callback):
     """
 
     def __init__(self, path: Path, root: Path, gt: dict[str, Any], every: int, frames: int, size: int,
-                 precision: str):
+                 precision: str, other: tuple[Path, dict[str, Any]] | None = None):
         self.path, self.root, self.every, self.size, self.precision = path, root, every, size, precision
-        step = max(1, len(gt["images"]) // frames)  # as since the curve existed: a resumed curve's frames
-        self.gt = gt_subset(gt, gt["images"][::step][:frames])
+        self.gt = _spaced(gt, frames)
+        # ``other``: (root, ground truth) of a look training never sees, scored alike as "other".
+        self.other = (other[0], _spaced(other[1], frames)) if other is not None else None
         self.points: list[dict[str, Any]] = read_json(path)["points"] if path.is_file() else []
         self.spent = self.points[-1]["seconds"] if self.points else 0.0
         self.t0 = time.perf_counter()
@@ -127,11 +128,21 @@ class APCurve(L.Callback):
         t1 = time.perf_counter()
         ev = evaluate_detector(detect_fn(module.segmenter, self.precision), self.root, self.gt, self.size,
                                progress=False)
+        point = {"step": step, "seconds": round(seconds, 1),
+                 **{k: ev[k]["mask"]["AP50"] for k in ("all", "static", "moving")}}
+        if self.other is not None:
+            point["other"] = evaluate_detector(detect_fn(module.segmenter, self.precision), self.other[0],
+                                               self.other[1], self.size, progress=False)["all"]["mask"]["AP50"]
         module.segmenter.train()
-        self.points.append({"step": step, "seconds": round(seconds, 1),
-                            **{k: ev[k]["mask"]["AP50"] for k in ("all", "static", "moving")}})
-        atomic_write_json(self.path, {"frames": len(self.gt["images"]), "metric": "mask AP50", "points": self.points})
+        self.points.append(point)
+        atomic_write_json(self.path, {"frames": len(self.gt["images"]), "metric": "mask AP50", "points": self.points,
+                                      **({"other": str(self.other[0])} if self.other is not None else {})})
         self.t0 += time.perf_counter() - t1  # scoring is not training time
+
+
+def _spaced(gt: dict[str, Any], frames: int) -> dict[str, Any]:
+    step = max(1, len(gt["images"]) // frames)  # as since the curve existed: a resumed curve's frames
+    return gt_subset(gt, gt["images"][::step][:frames])
 
 
 def gt_subset(gt: dict[str, Any], images: list[dict[str, Any]]) -> dict[str, Any]:
@@ -264,8 +275,14 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     )
     callbacks: list[L.Callback] = [checkpoint]
     if cfg.curve_every and gt is not None:
+        other = None
+        if cfg.curve_data:
+            other_gt = ground_truth_coco(cfg.curve_data, cfg.eval_split, every=cfg.eval_every)
+            if not other_gt["images"]:
+                raise ValueError(f"curve_data {cfg.curve_data}: no {cfg.eval_split} frames with ground truth")
+            other = (Path(cfg.curve_data), other_gt)
         callbacks.append(APCurve(out / "ap_curve.json", root, gt, cfg.curve_every, cfg.curve_frames, size,
-                                 cfg.precision))
+                                 cfg.precision, other))
     # Lightning's accelerator lines, tips and internal warnings go to OUT/logs/lightning.log, not the terminal.
     with lightning_log(out / "logs" / "lightning.log"):
         trainer = L.Trainer(

@@ -6,7 +6,7 @@ imports Lightning's training code.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 from opa.baselines.nofactor import NoFactor, NoFactorConfig
@@ -123,6 +123,10 @@ class TrainConfig(RunConfig):
     val_clips: ClipConfig = field(default_factory=ClipConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     pretrain: PretrainSegConfig = field(default_factory=PretrainSegConfig)
+    camera_auto: float | None = option(
+        0.5, "where pseudo-labelling saw the camera move (camera: auto) in at least this share of the training "
+        "split's frame pairs, OPA trains with the camera model: model.camera=homography, two context frames, D told "
+        "the observed motion (model.dynamics.velocity), said in one line, or why not; null: as configured")
     max_epochs: int = option(30, "epochs over the training clips")
     max_steps: int = option(-1, "stop after this many steps (-1: no limit)")
     max_minutes: float | None = option(None, "stop after this much wall time (checkpoint kept)")
@@ -148,6 +152,33 @@ class TrainConfig(RunConfig):
             if self.schedule == "staged" and self.staged.dynamics_share > 0:
                 raise ValueError("model.camera: the dynamics stage reads no frames, so it cannot see the camera's "
                                  "motion; set staged.dynamics_share=0")
+
+
+def resolve_camera(cfg: TrainConfig, moved_share: float | None) -> tuple[TrainConfig, str | None]:
+    """``cfg`` with the camera model where ``camera_auto`` asks for it (the training split's camera moved in
+    ``moved_share`` of its frame pairs), and the line that says so, or why not; (cfg, None) where nothing applies."""
+    if (cfg.camera_auto is None or moved_share is None or moved_share < cfg.camera_auto
+            or not uses_segmenter(cfg) or cfg.model.camera != "still"):
+        return cfg, None
+    seen = (f"the camera moved in {moved_share:.0%} of the training split's frame pairs (pseudo labels, camera: "
+            f"auto)")
+    why_not = ("model.movers measures motion in the image, the camera's with it" if cfg.model.movers else
+               "the dynamics stage reads no frames to see the camera in" if
+               cfg.schedule == "staged" and cfg.staged.dynamics_share > 0 else
+               "model.copy_from is not input" if cfg.model.copy_from != "input" else None)
+    if why_not:
+        return cfg, f"{seen}, but the camera model is not used: {why_not} (camera_auto=null to silence this)"
+    context = max(2, cfg.clips.context)
+
+    def widened(c: ClipConfig) -> ClipConfig:
+        # The same input frame: a fixed start moves back by the frames added before it, where the clip allows.
+        start = c.start - (context - c.context) * c.stride if c.starts == "fixed" else c.start
+        return replace(c, context=context, start=max(0, start))
+
+    model = replace(cfg.model, camera="homography", dynamics=replace(cfg.model.dynamics, velocity=True))
+    out = replace(cfg, model=model, clips=widened(cfg.clips), val_clips=widened(cfg.val_clips))
+    return out, (f"{seen}: training with model.camera=homography and {context} context frames, D told the observed "
+                 f"motion (camera_auto; camera_auto=null trains as configured)")
 
 
 def uses_segmenter(cfg: TrainConfig) -> bool:

@@ -27,9 +27,10 @@ from opa.data.coco import moving_share
 from opa.evaluation.metrics import copy_last, mse_per_step
 from opa.io import atomic_write_json, read_json, write_image
 from opa.model.opa import OPA
+from opa.motion.pseudo_labels import camera_moved_share
 # The configs live below the training loop (opa.training.config); re-exported here for existing callers.
 from opa.training.config import (METHODS, OptimConfig, StagedConfig, TrainConfig,  # noqa: F401
-                                 build_model, uses_ground_truth, uses_segmenter)
+                                 build_model, resolve_camera, uses_ground_truth, uses_segmenter)
 from opa.segmenter.config import PretrainSegConfig
 from opa.runtime import with_machine_precision
 from opa.training import calibrate
@@ -360,8 +361,12 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     if resume and not resuming:
         log(f"{out}: no checkpoint yet, starting from the beginning")
     cfg = with_machine_precision(cfg, log)
-    config_lib.save(cfg, out / "config.yaml")
     labels: Path | None = label_file(root, "train")
+    if uses_segmenter(cfg) and labels.is_file():
+        cfg, said = resolve_camera(cfg, camera_moved_share(read_json(labels)))
+        if said:
+            log(said)
+    config_lib.save(cfg, out / "config.yaml")
     if not uses_segmenter(cfg):
         labels = None  # the no-factor baselines have no segmenter to train
     elif not labels.is_file():
@@ -426,12 +431,15 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     module.loaders[2] = (train_loader, val_loader)
 
     max_seconds = cfg.max_minutes * 60 if cfg.max_minutes else None
+    # With max_steps the steps are the budget: the schedule (stages, anneal) and the cache follow the step count, so
+    # a seed names one model on a machine kind; max_minutes is then only a safety net on training (said if it binds).
+    by_steps = cfg.max_steps > 0
     if resuming and module.stage < 2 and _saved_stage(last) == 2:
         module.stage = 2  # past the cached stages already: the cache is neither built nor read
     if module.stage < 2:
         assert isinstance(module.model, OPA)
         bound = (cfg.staged.cache.max_share * max_seconds
-                 if cfg.staged.cache.max_share is not None and max_seconds is not None else None)
+                 if cfg.staged.cache.max_share is not None and max_seconds is not None and not by_steps else None)
         if cfg.staged.cache.window and shares is None:
             log(f"{label_path}: no pseudo labels, so staged.cache.window keeps each training video's first "
                 f"{cfg.staged.cache.window} cached frames")
@@ -466,14 +474,14 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
                            sampler=EpochSampler(dyn, cfg.seed, cfg.staged.epoch_steps * dbatch),
                            generator=torch.Generator().manual_seed(cfg.seed)),
                 module.loaders[1][1])
-        if max_seconds is not None:
+        if max_seconds is not None and not by_steps:
             # The cache was built in the cached stages' time: the budget is wall time, all of it.
             train_seconds = max_seconds - cache_seconds
             module.stage_ends = {0: cfg.staged.dynamics_share * train_seconds,
                                  1: cfg.staged.share * max_seconds - cache_seconds}
             max_seconds = train_seconds
 
-    module.train_seconds = max_seconds
+    module.train_seconds = None if by_steps else max_seconds
     # last.ckpt after every epoch (monitoring the step count, which always grows), and
     # best.ckpt by val MSE when there is a val split.
     callbacks: list[L.Callback] = [L.pytorch.callbacks.ModelCheckpoint(
@@ -511,9 +519,16 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     best = next((c for c in callbacks if getattr(c, "monitor", None) == "val/mse"), None)
     if best is not None and best.best_model_score is not None:
         metrics["best_val/mse"] = float(best.best_model_score)
+    steps = int(trainer.global_step)
+    cut_short = by_steps and steps < cfg.max_steps
+    if cut_short and trainer.is_global_zero:
+        log(f"{out}: max_minutes {cfg.max_minutes:g} stopped training at step {steps} of max_steps {cfg.max_steps}; "
+            f"this machine is slower than the preset assumed (raise max_minutes to train every step)")
     if trainer.is_global_zero:
         atomic_write_json(out / "run.json", {**run_info, "finished": True, "metrics": metrics,
-                                             "steps": int(trainer.global_step), "stage": module.stage,
+                                             **({"cut_short": {"step": steps, "of": cfg.max_steps}}
+                                                if cut_short else {}),
+                                             "steps": steps, "stage": module.stage,
                                              "stage2_epoch": module.stage2_epoch,
                                              "budget": module.budget(int(trainer.global_step))})
         log(f"{out}: {int(trainer.global_step)} steps; " + ", ".join(

@@ -59,7 +59,12 @@ def test_fallback_copies_the_input_where_validation_said_so_and_is_saved_with_th
     with torch.no_grad():
         own = model.rollout(image, 3)
     assert not torch.equal(own[1]["I_hat"], image)
-    assert model.set_fallback(torch.tensor([1.2, 0.8, 0.9]), torch.tensor([1.0, 1.0, 1.0])) == [1]
+    # Four validation clips: step 1 loses, step 2 wins clearly, step 3 wins on average but within the noise.
+    clips = torch.tensor([[1.2, 0.80, 0.5], [1.1, 0.82, 1.2], [1.3, 0.79, 0.6], [1.2, 0.81, 1.3]])
+    assert model.set_fallback(clips, torch.ones(4, 3)) == [1, 3]
+    # One clip shows no error to beat: every step copies until more clips show the model helps.
+    assert model.set_fallback(torch.tensor([[0.5, 0.5, 0.5]]), torch.ones(1, 3)) == [1, 2, 3]
+    assert model.set_fallback(clips[:, [0, 1, 1]], torch.ones(4, 3)) == [1]
     with torch.no_grad():
         outs = model.rollout(image, 3)
         judged = model.rollout(image, 3, fallback=False)  # what validation scores
@@ -77,7 +82,7 @@ def test_fallback_copies_the_input_where_validation_said_so_and_is_saved_with_th
 
 def test_fallback_off_never_copies_whatever_validation_said():
     model = _model(fallback=False)
-    model.set_fallback(torch.tensor([2.0]), torch.tensor([1.0]))
+    model.set_fallback(torch.tensor([[2.0], [2.1]]), torch.ones(2, 1))
     assert model.fallback_steps() == []
 
 
@@ -159,8 +164,8 @@ def _losing_model(guard: bool) -> OPA:
     model = _model()
     for p in model.generator.parameters():
         torch.nn.init.normal_(p, std=0.2)
-    better = torch.tensor([0.8, 0.8, 0.9])
-    model.set_fallback(torch.tensor([1.2, 0.8, 0.9]) if guard else better, torch.ones(3))
+    better = torch.tensor([[0.8, 0.8, 0.9], [0.7, 0.8, 0.8]])
+    model.set_fallback(torch.tensor([[1.2, 0.8, 0.9], [1.1, 0.7, 0.8]]) if guard else better, torch.ones(2, 3))
     return model
 
 

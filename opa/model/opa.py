@@ -74,9 +74,17 @@ class OPA(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def set_fallback(self, model_mse: torch.Tensor, copy_mse: torch.Tensor) -> list[int]:
-        """model.fallback: steps (1-based) whose validation MSE ``model_mse[k]`` is above copy-last's
-        ``copy_mse[k]`` copy the input frame from now on; returns them."""
-        worse = (model_mse > copy_mse).cpu()
+        """model.fallback from validation's MSE per clip and step, ``model_mse`` and ``copy_mse`` (N, K): step k
+        keeps the model's frame only where the model beats copy-last by more than twice the paired standard error
+        of their difference over the N clips, else it copies the input frame from now on; returns those steps.
+        One clip (or a (K,) tensor) shows no error, so every step copies: a model must show it helps to be used."""
+        diff = (model_mse.reshape(-1, model_mse.shape[-1]) - copy_mse.reshape(-1, copy_mse.shape[-1])).double()
+        n = diff.shape[0]
+        if n < 2:
+            worse = torch.ones(diff.shape[1], dtype=torch.bool)
+        else:
+            stderr = diff.std(0) / n ** 0.5
+            worse = (diff.mean(0) + 2 * stderr >= 0).cpu()
         self.copy_steps.zero_()
         self.copy_steps[: len(worse)] = worse[:MAX_STEPS]
         return self.fallback_steps()

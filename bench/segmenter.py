@@ -128,7 +128,7 @@ def profile_pretrain(data: str, config: str | None, overrides: list[str], steps:
           f"pretrain-seg runs it twice (before and after training)")
 
 
-def summarise_run(seg: str) -> None:
+def summarise_run(seg: str, figure: str | None = None) -> None:
     """Steps per second and mask AP50 per training minute of a finished pre-training, round by round."""
     import json
     import os
@@ -156,8 +156,11 @@ def summarise_run(seg: str) -> None:
         points = json.loads(curve.read_text())["points"] if curve.is_file() else []
         for p in points:  # AP on the curve's frames, at training seconds (AP scoring not counted)
             minutes = (before + p["seconds"]) / 60
+            other = f"; curve_data {p['other']:.3f}" if "other" in p else ""
             print(f"{entry.get('round', 1):>5} {p['step']:>6} {minutes:>9.2f} {p['step'] / p['seconds']:>8.2f} "
-                  f"{p['all']:>9.3f} {p['all'] / minutes:>9.3f}   (AP curve, {len(points)} points)")
+                  f"{p['all']:>9.3f} {p['all'] / minutes:>9.3f}   (AP curve, {len(points)} points{other})")
+        if points and figure:
+            _curve_figure(points, figure, f"{root} (round {entry.get('round', 1)})")
         ap50, seconds = entry.get("mask_AP50"), entry.get("train_seconds")
         if ap50 is not None and seconds:
             minutes = (before + seconds) / 60
@@ -172,10 +175,33 @@ def summarise_run(seg: str) -> None:
             print(f"{'':>5} its {c['minutes']:g} min safety bound stopped it at step {c['step']} of {c['of']}")
 
 
+def _curve_figure(points: list[dict], path: str, title: str) -> None:
+    """Mask AP50 against steps: the eval split, and curve_data's set where the curve scored one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    steps = [p["step"] for p in points]
+    ax.plot(steps, [p["all"] for p in points], marker="o", label="own look (test split)")
+    if all("other" in p for p in points):
+        ax.plot(steps, [p["other"] for p in points], marker="s", label="curve_data (unseen look)")
+    ax.set_xlabel("pre-training step (batch 4)")
+    ax.set_ylabel("mask AP50")
+    ax.set_title(title, fontsize="small")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"{path}: the AP curve")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=None, help="profile opa pretrain-seg on this dataset's pseudo labels")
     ap.add_argument("--run", default=None, help="summarise a finished pre-training folder: steps/s, AP50 per minute")
+    ap.add_argument("--figure", default=None, help="with --run: draw its AP curve into this PNG")
     ap.add_argument("--config", default="configs/pretrain-seg-cpu.yaml", help="with --data: the pretrain-seg config")
     ap.add_argument("overrides", nargs="*", metavar="key=value", help="with --data: config overrides")
     ap.add_argument("--backbones", default="resnet18,resnet50")
@@ -185,7 +211,7 @@ def main() -> None:
     ap.add_argument("--proposals-detect", type=int, default=SegmenterConfig.proposals_detect)
     args = ap.parse_args()
     if args.run:
-        summarise_run(args.run)
+        summarise_run(args.run, args.figure)
         return
     if args.data:
         profile_pretrain(args.data, args.config, args.overrides, max(args.steps, 1))

@@ -114,8 +114,8 @@ class Predictor:
         frames = np.stack([to_uint8(o["I_hat"][0]) for o in outs])
         guarded = [k for k, o in enumerate(outs, 1) if o.get("fallback")]
         if guarded and log is not None:
-            log(f"step(s) {', '.join(map(str, guarded))}: the input frame, copied by model.fallback (the model's "
-                "validation MSE there was above copy-last's); the objects there are still D's prediction")
+            log(f"step(s) {', '.join(map(str, guarded))}: the input frame, copied by model.fallback (validation did "
+                "not show the model beating copy-last there by two standard errors); the objects are still D's")
         objects: list[list[dict[str, Any]]] = []
         for o in outs:
             step: list[dict[str, Any]] = []

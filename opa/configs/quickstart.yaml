@@ -6,20 +6,21 @@
 # (112 px, frames 4, 6, 8, 10) on the test split and on 16 videos of the unseen look.
 simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
 unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
-# The segmenter: configs/pretrain-seg-cpu.yaml's, with fewer steps: 250 + 70, what 7.5 minutes bought a 2-core CPU
-# without bfloat16 units, so one seed gives one segmenter. max_minutes is a safety net for a slower machine (it
-# says so when it stops a round; docs/results.md, "Pre-training bounded by steps").
+# The segmenter: configs/pretrain-seg-cpu.yaml's, in one round of 320 steps (what 7.5 minutes bought a 2-core CPU
+# without bfloat16 units), so one seed gives one segmenter: at these steps one round beat 250 + 70 steps of two on three
+# seeds, mask AP50 0.498 against 0.398 own, 0.341 against 0.273 unseen (docs/results.md, "One round of pre-training").
+# max_minutes is a safety net for a slower machine (it says so when it stops a round).
 pretrain:
   include: pretrain-seg-cpu.yaml
   accelerator: cpu
-  steps: 250
+  rounds: 1
+  steps: 320
   max_minutes: 12.0
   warmup_steps: 30
   val_every: 100
   viz: 4
   eval_every: 2
   curve_every: 0
-  self_train: {every: 4, steps: 70}
 # OPA and the baselines: configs/cpu.yaml's training (opa/quickstart.py reads that file), on the CPU, bounded by the
 # steps below: what 7, 3, 1 and 1 minutes bought a 2-core CPU without bfloat16 units, so one seed gives one set of
 # models (docs/results.md, "Training bounded by steps"). The minutes are safety nets for a slower machine (said and

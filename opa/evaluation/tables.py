@@ -47,7 +47,7 @@ def guarded_lines(report: dict[str, Any]) -> list[str]:
         if steps:
             trained = f"; {as_trained_name(n)} is its own frames there" if v.get("as_trained") else ""
             lines.append(f"{n}: step(s) {', '.join(map(str, steps))} are the input frame, guarded "
-                         f"(model.fallback: its validation MSE there was above copy-last's){trained}")
+                         f"(model.fallback: validation did not show it beating copy-last there by two standard errors){trained}")
     return lines
 
 

@@ -114,8 +114,8 @@ class Predictor:
         frames = np.stack([to_uint8(o["I_hat"][0]) for o in outs])
         guarded = [k for k, o in enumerate(outs, 1) if o.get("fallback")]
         if guarded and log is not None:
-            log(f"step(s) {', '.join(map(str, guarded))}: the input frame, copied by model.fallback (validation did "
-                "not show the model beating copy-last there by two standard errors); the objects are still D's")
+            log(f"step(s) {', '.join(map(str, guarded))}: the input frame, copied by model.fallback (at its last "
+                "validation the model did not beat copy-last there, or had one clip); the objects are still D's")
         objects: list[list[dict[str, Any]]] = []
         for o in outs:
             step: list[dict[str, Any]] = []

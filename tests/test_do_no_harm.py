@@ -59,12 +59,12 @@ def test_fallback_copies_the_input_where_validation_said_so_and_is_saved_with_th
     with torch.no_grad():
         own = model.rollout(image, 3)
     assert not torch.equal(own[1]["I_hat"], image)
-    # Four validation clips: step 1 loses, step 2 wins clearly, step 3 wins on average but within the noise.
-    clips = torch.tensor([[1.2, 0.80, 0.5], [1.1, 0.82, 1.2], [1.3, 0.79, 0.6], [1.2, 0.81, 1.3]])
-    assert model.set_fallback(clips, torch.ones(4, 3)) == [1, 3]
-    # One clip shows no error to beat: every step copies until more clips show the model helps.
+    # Two validation clips: step 1 loses to copy-last on average, steps 2 and 3 win (step 3 on average only).
+    clips = torch.tensor([[1.3, 0.8, 0.5], [1.1, 0.82, 1.2]])
+    assert model.set_fallback(clips, torch.ones(2, 3)) == [1]
+    # One clip is no evidence a win carries over: every step copies until more clips show the model helps.
     assert model.set_fallback(torch.tensor([[0.5, 0.5, 0.5]]), torch.ones(1, 3)) == [1, 2, 3]
-    assert model.set_fallback(clips[:, [0, 1, 1]], torch.ones(4, 3)) == [1]
+    assert model.set_fallback(clips, torch.ones(2, 3)) == [1]
     with torch.no_grad():
         outs = model.rollout(image, 3)
         judged = model.rollout(image, 3, fallback=False)  # what validation scores

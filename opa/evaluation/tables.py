@@ -47,7 +47,7 @@ def guarded_lines(report: dict[str, Any]) -> list[str]:
         if steps:
             trained = f"; {as_trained_name(n)} is its own frames there" if v.get("as_trained") else ""
             lines.append(f"{n}: step(s) {', '.join(map(str, steps))} are the input frame, guarded "
-                         f"(model.fallback: validation did not show it beating copy-last there by two standard errors){trained}")
+                         f"(model.fallback: at its last validation it did not beat copy-last there, or had one clip to show it){trained}")
     return lines
 
 

@@ -43,8 +43,8 @@ class ModelConfig:
         0.1, "with clips.context > 1: an entity's partner in the context frame before lies at most this far away "
         "(image fraction); farther, or none, and it starts at rest")
     fallback: bool = option(
-        True, "do no harm: at each predicted step where the last validation did not show the model beating "
-        "copy-last by more than twice the paired standard error of their per-clip MSE difference, the "
+        True, "do no harm: at each predicted step where the last validation's MSE was not below copy-last's (every "
+        "step where it had one clip: no evidence a win carries over), the "
         "predicted frame is the input frame (boxes and masks stay D's); which steps is saved with the model, said "
         "at every validation, by opa predict and in every evaluation, which scores the model both guarded and as "
         "trained. A checkpoint without that record (trained before it, or with this off) guards no step")

@@ -75,16 +75,15 @@ class OPA(nn.Module):
 
     def set_fallback(self, model_mse: torch.Tensor, copy_mse: torch.Tensor) -> list[int]:
         """model.fallback from validation's MSE per clip and step, ``model_mse`` and ``copy_mse`` (N, K): step k
-        keeps the model's frame only where the model beats copy-last by more than twice the paired standard error
-        of their difference over the N clips, else it copies the input frame from now on; returns those steps.
-        One clip (or a (K,) tensor) shows no error, so every step copies: a model must show it helps to be used."""
-        diff = (model_mse.reshape(-1, model_mse.shape[-1]) - copy_mse.reshape(-1, copy_mse.shape[-1])).double()
-        n = diff.shape[0]
-        if n < 2:
-            worse = torch.ones(diff.shape[1], dtype=torch.bool)
+        keeps the model's frame only where its mean over the N clips is below copy-last's, else it copies the
+        input frame from now on; returns those steps. One clip (or a (K,) tensor) is no evidence that a win carries
+        over to the next clip (on a recording cut in time the next minute looks otherwise), so every step copies."""
+        model_mse = model_mse.reshape(-1, model_mse.shape[-1])
+        copy_mse = copy_mse.reshape(-1, copy_mse.shape[-1])
+        if model_mse.shape[0] < 2:
+            worse = torch.ones(model_mse.shape[1], dtype=torch.bool)
         else:
-            stderr = diff.std(0) / n ** 0.5
-            worse = (diff.mean(0) + 2 * stderr >= 0).cpu()
+            worse = (model_mse.double().mean(0) >= copy_mse.double().mean(0)).cpu()
         self.copy_steps.zero_()
         self.copy_steps[: len(worse)] = worse[:MAX_STEPS]
         return self.fallback_steps()

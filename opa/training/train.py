@@ -268,8 +268,9 @@ class OPAModule(L.LightningModule):
             if now != before and self.trainer.is_global_zero:
                 ratio = ", ".join(f"{r:.3f}" for r in (mse.mean(0) / copy.mean(0).clamp(min=1e-12)).tolist())
                 self._say(f"model.fallback: step(s) {now or 'none'} copy the input frame from now on "
-                          f"(validation MSE / copy-last per step {ratio} over {mse.shape[0]} clip(s); a step is the "
-                          f"model's where it beats copy-last by more than twice the paired standard error)")
+                          f"(validation MSE / copy-last per step {ratio} over {mse.shape[0]} clip(s)"
+                          + ("; one clip shows too little to use the model at any step" if mse.shape[0] < 2 else "")
+                          + ")")
         for k in range(mse.shape[1]):
             self.log(f"val/mse_step{k + 1}", mse[:, k].mean(), rank_zero_only=True)
             self.log(f"val/mse_copy_last_step{k + 1}", copy[:, k].mean(), rank_zero_only=True)

@@ -142,11 +142,12 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
     started = time.strftime("%Y-%m-%dT%H:%M:%S")
     here = machine()  # the numbers differ by machine kind (bfloat16 units or not): say which ran them
 
-    minutes = {"opa": cfg.opa_minutes, "opa-oracle": cfg.oracle_minutes,
-               "nofactor": cfg.nofactor_minutes, "nofactor-gt": cfg.nofactor_minutes, "simvp": cfg.simvp_minutes}
-    steps_of = {"opa": cfg.opa_steps, "opa-oracle": cfg.oracle_steps,
-                "nofactor": cfg.nofactor_steps, "nofactor-gt": cfg.nofactor_steps, "simvp": cfg.simvp_steps}
-    train_left = [sum(minutes[m] for m in methods[i:]) for i in range(len(methods))]
+    # Each method's budget: (steps, safety-net minutes).
+    budget_of = {"opa": (cfg.opa_steps, cfg.opa_minutes), "opa-oracle": (cfg.oracle_steps, cfg.oracle_minutes),
+                 "nofactor": (cfg.nofactor_steps, cfg.nofactor_minutes),
+                 "nofactor-gt": (cfg.nofactor_steps, cfg.nofactor_minutes),
+                 "simvp": (cfg.simvp_steps, cfg.simvp_minutes)}
+    train_left = [sum(budget_of[m][1] for m in methods[i:]) for i in range(len(methods))]
     bounded = (cfg.pretrain.max_minutes or 0.0) + train_left[0]
 
     _stage(log, 1, n_stages, f"simulate {cfg.simulate.videos} videos -> {data}", t0, bounded)
@@ -172,13 +173,14 @@ def quickstart(out: str | Path, cfg: QuickstartConfig | None = None, log: Callab
     trained_now = False
     for i, method in enumerate(methods):
         run = runs / method
-        _stage(log, 4 + i, n_stages, f"train {method} ({steps_of[method]} steps, stopped at {minutes[method]:g} min "
-               f"if not done) -> {run}", t0, train_left[i])
+        steps, minutes = budget_of[method]
+        _stage(log, 4 + i, n_stages, f"train {method} ({steps} steps, stopped at {minutes:g} min if not done) -> {run}",
+               t0, train_left[i])
         info = read_json(run / "run.json") if (run / "run.json").is_file() else {}
         if info.get("finished"):
             log(f"{run}: done already")
             continue
-        tcfg = replace(cfg.train, method=method, max_steps=steps_of[method], max_minutes=minutes[method])
+        tcfg = replace(cfg.train, method=method, max_steps=steps, max_minutes=minutes)
         resume = (run / "checkpoints" / "last.ckpt").is_file()
         seg = seg_out / "segmenter.pt" if method in ("opa", "opa-oracle") else None
         timed(f"train_{method}", lambda: train(data, run, tcfg, segmenter=seg, resume=resume, log=log))

@@ -11,6 +11,19 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from opa.data.sim.simulate import SimConfig, simulate  # noqa: E402
 
 TINY = dict(videos=5, frames=10, size=64, min_height=2, max_height=4, seed=3, splits="0.6,0.2,0.2")
+NATIVE_BF16 = ("bfloat16 is emulated on this CPU (about 10 x slower), where precision: auto never chooses it; "
+               "it runs where the CPU has the units")
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line("markers", f"native_bf16: a bf16 test, skipped where {NATIVE_BF16}")
+
+
+def pytest_runtest_setup(item) -> None:
+    from opa.runtime import bf16_native
+
+    if item.get_closest_marker("native_bf16") and not bf16_native("cpu"):
+        pytest.skip(NATIVE_BF16)
 
 
 @pytest.fixture(scope="session")

@@ -2,6 +2,7 @@
 motion the flow measured, so an object the segmenter misses is still predicted."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -54,6 +55,24 @@ def test_a_moving_square_is_found_in_the_later_frame_with_its_motion():
     assert iou[best] > 0.5  # the later frame's pixels (where the square is now), not the earlier's
     assert np.allclose(found[best][1], SHIFT, atol=0.75)
     assert not movers.moving_regions(image, image, movers.rule(SIZE), flow_fn(movers.rule(SIZE).flow))
+
+
+def test_a_region_over_max_area_is_background_not_a_mover():
+    # A fake flow moves a block of the frame by 3 px: at 60% of the frame it is background (a lighting change, a
+    # pan the camera fit missed), as in the pseudo labels; at 10% it is a mover.
+    cfg = dataclasses.replace(movers.rule(SIZE), camera="still")
+    frame = np.full((SIZE, SIZE, 3), 128, np.uint8)
+
+    def block_flow(side: int):
+        def flow(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            f = np.zeros((SIZE, SIZE, 2), np.float32)
+            f[:side, :side] = 3.0
+            return f
+        return flow
+
+    assert movers.moving_regions(frame, frame, cfg, block_flow(int(SIZE * 0.78))) == []
+    small = movers.moving_regions(frame, frame, cfg, block_flow(int(SIZE * 0.32)))
+    assert len(small) == 1 and 0.08 < small[0][0].mean() < 0.12
 
 
 def _dets(boxes, scores, motion=None) -> Detections:

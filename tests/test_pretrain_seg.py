@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from opa import config as config_lib
-from opa.runtime import bf16_native
 from opa.segmenter.model import SegmenterConfig
 from opa.segmenter.pretrain import PretrainSegConfig, pretrain_segmenter
 
@@ -119,8 +118,7 @@ def test_rounds_self_train_and_resume(tiny_labels, tmp_path):
     assert sum("already trained" in m for m in messages) == 2 and not any("resuming" in m for m in messages)
 
 
-@pytest.mark.skipif(not bf16_native("cpu"), reason="bfloat16 is emulated on this CPU (about 10 x slower: this "
-                    "test took 50 s), where precision: auto never chooses it; it runs where the CPU has the units")
+@pytest.mark.native_bf16
 def test_pretrain_under_bf16_autocast_trains_scores_and_draws_its_curve(tiny_labels, tmp_path):
     # configs/pretrain-seg-cpu.yaml trains under bf16 where the CPU has bfloat16 units: 2 steps, two frames scored.
     out = tmp_path / "seg"

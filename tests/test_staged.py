@@ -17,15 +17,12 @@ from opa import config as config_lib
 from opa.model import movers
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
 from opa.io import read_json
-from opa.runtime import bf16_native
 from opa.model.opa import OPA
 from opa.training import cache as cache_mod
 from opa.training.cache import CacheConfig, CachedClips, build_cache, frame_objects
 from opa.training.train import TrainConfig, load_checkpoint, train
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
-NATIVE_BF16 = pytest.mark.skipif(not bf16_native("cpu"), reason="bfloat16 is emulated on this CPU (about 10 x "
-                                 "slower), where precision: auto never chooses it; it runs where the CPU has the units")
 QUIET = lambda m: None  # noqa: E731
 
 
@@ -104,7 +101,7 @@ def test_with_movers_the_cache_holds_what_the_live_model_finds_by_motion(tiny_la
     assert torch.equal(one.boxes, alone.boxes) and torch.equal(one.valid, alone.valid)
 
 
-@NATIVE_BF16
+@pytest.mark.native_bf16
 def test_bf16_cache_holds_close_detections_under_its_own_key(tiny_labels, segmenter_run, tmp_path):
     """cache.bf16 runs the segmenter under bfloat16 autocast: its own cache, the same frames, close boxes."""
     model = _model(segmenter_run)
@@ -270,9 +267,9 @@ def _stopped_and_resumed_equals(data: Path, seg: Path, cfg: TrainConfig, tmp_pat
 
 # OPA once, with velocity. OPA's runs only where bf16 is native: emulated, each takes ~30 s, and there
 # precision: auto never picks it (the pixel baselines still cover the bf16 loop on every machine).
-@pytest.mark.parametrize("method,extra", [pytest.param("opa-oracle", (), marks=NATIVE_BF16), ("nofactor", ()),
+@pytest.mark.parametrize("method,extra", [pytest.param("opa-oracle", (), marks=pytest.mark.native_bf16), ("nofactor", ()),
                                           ("nofactor-gt", ()), ("simvp", ()),
-                                          pytest.param("opa", ("model.dynamics.velocity=true",), marks=NATIVE_BF16)])
+                                          pytest.param("opa", ("model.dynamics.velocity=true",), marks=pytest.mark.native_bf16)])
 def test_every_method_trains_under_bf16(tiny_labels, segmenter_run, tmp_path, method, extra):
     # configs/cpu.yaml trains under bf16 autocast: D's bf16 outputs meet float32 targets in both stages.
     cfg = _cfg("precision=bf16-mixed", f"method={method}", "staged.epochs=1", "staged.epoch_steps=2",

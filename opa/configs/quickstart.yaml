@@ -6,16 +6,16 @@
 # (112 px, frames 4, 6, 8, 10) on the test split and on 16 videos of the unseen look.
 simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
 unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
-# The segmenter: configs/pretrain-seg-cpu.yaml's, in one round of 320 steps (what 7.5 minutes bought a 2-core CPU
-# without bfloat16 units), so one seed gives one segmenter: at these steps one round beat 250 + 70 steps of two on three
-# seeds, mask AP50 0.498 against 0.398 own, 0.341 against 0.273 unseen (docs/results.md, "One round of pre-training").
-# max_minutes is a safety net for a slower machine (it says so when it stops a round).
+# The segmenter: configs/pretrain-seg-cpu.yaml's, in one round of 600 steps (about 12 minutes on a 2-core CPU without
+# bfloat16 units), so one seed gives one segmenter. Steps are what it lacked: one long pre-training's mask AP50 rose from
+# 0.51 at 250 steps to 0.74 at 500 (docs/results.md, "The segmenter's ceiling"). max_minutes is a safety net for a
+# slower machine (it says so when it stops a round).
 pretrain:
   include: pretrain-seg-cpu.yaml
   accelerator: cpu
   rounds: 1
-  steps: 320
-  max_minutes: 12.0
+  steps: 600
+  max_minutes: 20.0
   warmup_steps: 30
   val_every: 100
   viz: 4

@@ -139,8 +139,13 @@ def summarise_run(seg: str, figure: str | None = None) -> None:
     root = Path(seg)
     # Several rounds train in SEG/round<r> (each with its round.json); one trains in SEG itself.
     rounds = [(f.parent, json.loads(f.read_text())) for f in sorted(root.glob("round*/round.json"))]
-    if not rounds:
+    if not rounds and (root / "eval.json").is_file():
         rounds = [(root, json.loads((root / "eval.json").read_text())["rounds"][0])]
+    elif not rounds and (root / "ap_curve.json").is_file():  # stopped before its end: the curve so far
+        rounds = [(root, {"round": 1})]
+        print(f"{root}: unfinished (no eval.json); its AP curve so far")
+    elif not rounds:
+        raise SystemExit(f"{root}: neither eval.json nor ap_curve.json: not a pre-training folder")
     here = machine()
     print(f"{root}: {here['cpu']}, {here['cores']} cores, bfloat16 units: {here['cpu_bf16_units']} "
           f"({os.environ.get('OMP_NUM_THREADS', torch.get_num_threads())} threads now)")
@@ -182,16 +187,19 @@ def _curve_figure(points: list[dict], path: str, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig, ax = plt.subplots(figsize=(7.5, 3.2))
     steps = [p["step"] for p in points]
     ax.plot(steps, [p["all"] for p in points], marker="o", label="own look (test split)")
+    for part, style in (("static", ":"), ("moving", "--")):
+        if all(p.get(part) is not None for p in points):
+            ax.plot(steps, [p[part] for p in points], style, color="C0", alpha=0.7, label=f"own look, {part} objects")
     if all("other" in p for p in points):
         ax.plot(steps, [p["other"] for p in points], marker="s", label="curve_data (unseen look)")
     ax.set_xlabel("pre-training step (batch 4)")
     ax.set_ylabel("mask AP50")
     ax.set_title(title, fontsize="small")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
+    ax.legend(fontsize="small", loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     print(f"{path}: the AP curve")

@@ -6,10 +6,10 @@
 # (112 px, frames 4, 6, 8, 10) on the test split and on 16 videos of the unseen look.
 simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
 unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
-# The segmenter: configs/pretrain-seg-cpu.yaml's, in one round of 600 steps (about 12 minutes on a 2-core CPU without
-# bfloat16 units), so one seed gives one segmenter. Steps are what it lacked: one long pre-training's mask AP50 rose from
-# 0.51 at 250 steps to 0.74 at 500 (docs/results.md, "The segmenter's ceiling"). max_minutes is a safety net for a
-# slower machine (it says so when it stops a round).
+# The segmenter: configs/pretrain-seg-cpu.yaml's, in one round of 600 steps (about 13 minutes on a 2-core CPU without
+# bfloat16 units), so one seed gives one segmenter. Over three seeds 600 steps beat 320: mask AP50 0.644 against 0.498
+# own, 0.452 against 0.341 unseen; past about 500 the still objects are unlearnt (docs/results.md, "Six hundred steps of
+# pre-training", "The segmenter's ceiling"). max_minutes is a safety net for a slower machine (said when it acts).
 pretrain:
   include: pretrain-seg-cpu.yaml
   accelerator: cpu

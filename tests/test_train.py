@@ -232,3 +232,13 @@ def test_a_removed_option_is_refused_by_name(override):
         assert "unknown key" in said and key in said
     else:
         assert key in said and repr(value) in said
+
+
+def test_with_max_steps_max_epochs_does_not_end_a_run_before_its_steps(tiny_labels, tmp_path):
+    # A preset's max_epochs (cpu.yaml: 200) once ended a 4000-step SimVP at 2800 steps: steps are the budget.
+    out = tmp_path / "simvp"
+    train(tiny_labels, out, _cfg("method=simvp", "max_steps=7", "max_epochs=1", "log_images=0"), log=lambda m: None)
+    blob = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    info = json.loads((out / "run.json").read_text())
+    assert blob["global_step"] == 7 and blob["epoch"] >= 1  # more than the one epoch max_epochs allowed
+    assert info["steps"] == 7 and "cut_short" not in info

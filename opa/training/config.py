@@ -127,8 +127,8 @@ class TrainConfig(RunConfig):
         0.5, "where pseudo-labelling saw the camera move (camera: auto) in at least this share of the training "
         "split's frame pairs, OPA trains with the camera model: model.camera=homography, two context frames, D told "
         "the observed motion (model.dynamics.velocity), said in one line, or why not; null: as configured")
-    max_epochs: int = option(30, "epochs over the training clips")
-    max_steps: int = option(-1, "stop after this many steps (-1: no limit)")
+    max_epochs: int = option(30, "epochs over the training clips, where max_steps is unset")
+    max_steps: int = option(-1, "stop after this many steps, however many epochs they take (-1: no limit: max_epochs)")
     max_minutes: float | None = option(None, "stop after this much wall time (checkpoint kept)")
     batch_size: int = option(4, "clips per step")
     log_images: int = option(4, "val clips drawn (input, truth, prediction) each epoch")

@@ -187,8 +187,10 @@ class OPAModule(L.LightningModule):
         torch.manual_seed(self.cfg.seed * 100003 + self.current_epoch)
 
     def on_train_epoch_end(self) -> None:
-        # max_epochs counts stage 2's epochs; stage 1 is bounded by its own budget.
-        if self.stage2_epoch is not None and self.current_epoch + 1 - self.stage2_epoch >= self.cfg.max_epochs:
+        # max_epochs counts stage 2's epochs; stage 1 is bounded by its own budget. With max_steps the steps are the
+        # budget, and max_epochs never ends a run before them.
+        if (self.cfg.max_steps <= 0 and self.stage2_epoch is not None
+                and self.current_epoch + 1 - self.stage2_epoch >= self.cfg.max_epochs):
             self.trainer.should_stop = True
 
     # ---- steps ---------------------------------------------------------------------------
@@ -506,7 +508,8 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     with lightning_log(out / "logs" / "lightning.log"):
         trainer = L.Trainer(
             # Stage 2 counts its own epochs (on_train_epoch_end); stage 1 is bounded by its budget.
-            max_epochs=-1 if staged else cfg.max_epochs, max_steps=cfg.max_steps,
+            # With max_steps the steps are the budget: max_epochs must not end a run before them.
+            max_epochs=-1 if staged or by_steps else cfg.max_epochs, max_steps=cfg.max_steps,
             max_time={"seconds": max(max_seconds, 1.0)} if max_seconds is not None else None,
             accelerator=cfg.accelerator, devices=cfg.devices, strategy=cfg.strategy, precision=cfg.precision,
             callbacks=callbacks, logger=loggers, log_every_n_steps=1 if len(train_loader) < 10 else 10,
@@ -524,8 +527,11 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     steps = int(trainer.global_step)
     cut_short = by_steps and steps < cfg.max_steps
     if cut_short and trainer.is_global_zero:
-        log(f"{out}: max_minutes {cfg.max_minutes:g} stopped training at step {steps} of max_steps {cfg.max_steps}; "
-            f"this machine is slower than the preset assumed (raise max_minutes to train every step)")
+        why = (f"max_minutes {cfg.max_minutes:g} stopped training" if cfg.max_minutes is not None
+               else "training stopped")
+        log(f"{out}: {why} at step {steps} of max_steps {cfg.max_steps}"
+            + ("; this machine is slower than the preset assumed (raise max_minutes to train every step)"
+               if cfg.max_minutes is not None else ""))
     if trainer.is_global_zero:
         atomic_write_json(out / "run.json", {**run_info, "finished": True, "metrics": metrics,
                                              **({"cut_short": {"step": steps, "of": cfg.max_steps}}

@@ -23,6 +23,7 @@ from opa.training.cache import CacheConfig, CachedClips, build_cache, frame_obje
 from opa.training.train import TrainConfig, load_checkpoint, train
 
 TINY = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+NATIVE_BF16 = pytest.mark.native_bf16  # skipped where bfloat16 is emulated (tests/conftest.py)
 QUIET = lambda m: None  # noqa: E731
 
 
@@ -267,9 +268,9 @@ def _stopped_and_resumed_equals(data: Path, seg: Path, cfg: TrainConfig, tmp_pat
 
 # OPA once, with velocity. OPA's runs only where bf16 is native: emulated, each takes ~30 s, and there
 # precision: auto never picks it (the pixel baselines still cover the bf16 loop on every machine).
-@pytest.mark.parametrize("method,extra", [pytest.param("opa-oracle", (), marks=pytest.mark.native_bf16), ("nofactor", ()),
+@pytest.mark.parametrize("method,extra", [pytest.param("opa-oracle", (), marks=NATIVE_BF16), ("nofactor", ()),
                                           ("nofactor-gt", ()), ("simvp", ()),
-                                          pytest.param("opa", ("model.dynamics.velocity=true",), marks=pytest.mark.native_bf16)])
+                                          pytest.param("opa", ("model.dynamics.velocity=true",), marks=NATIVE_BF16)])
 def test_every_method_trains_under_bf16(tiny_labels, segmenter_run, tmp_path, method, extra):
     # configs/cpu.yaml trains under bf16 autocast: D's bf16 outputs meet float32 targets in both stages.
     cfg = _cfg("precision=bf16-mixed", f"method={method}", "staged.epochs=1", "staged.epoch_steps=2",

@@ -30,7 +30,7 @@ from torchvision.ops import box_iou
 
 from opa.model.boxes import mask_box
 from opa.motion.flow import FlowFn, flow_fn
-from opa.motion.hulls import camera_motion, drop_background, frame_hulls, object_flow, rasterize_hull
+from opa.motion.hulls import moving_hulls, rasterize_hull
 from opa.motion.pseudo_labels import PseudoLabelConfig
 from opa.segmenter.model import Detections, Segmenter
 
@@ -89,12 +89,8 @@ def moving_regions(before: np.ndarray, image: np.ndarray, cfg: PseudoLabelConfig
     ``image``'s pixels, without what its background limits drop (a region over ``max_area`` of the frame, or
     one moving as the camera does); ``motion`` is (dx, dy), how far each region moved (:func:`region_motion`).
     """
-    raw = flow(image, before)
-    hom = camera_motion(raw, cfg)
-    back, _ = object_flow(raw, cfg, hom)
-    # Background is not an object here either: the labels' limits (max_area, camera_tol) drop what they drop.
-    hulls, _ = drop_background(frame_hulls(back, image, cfg), raw, hom, cfg)
-    h, w = back.shape[:2]
+    hulls = moving_hulls(flow(image, before), image, cfg).hulls
+    h, w = image.shape[:2]
     return [(m, region_motion(before, image, m)) for m in (rasterize_hull(hull, h, w) for hull in hulls) if m.any()]
 
 

@@ -4,11 +4,13 @@ A frame pair's flow is computed at model size (``flow_at_model_size``) and, as
 the config says, has the camera's motion taken out (``object_flow``); its
 moving pixels become components and their convex hulls (``hulls_from_flow``,
 or movers split apart by ``frame_hulls``), those that are background dropped
-(``drop_background``), rasterised at any resolution (``rasterize_hull``).
+(``drop_background``), rasterised at any resolution (``rasterize_hull``);
+``moving_hulls`` runs the rule from flow to hulls on one frame pair.
 Settings are a ``PseudoLabelConfig`` (opa.motion.pseudo_labels).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import cv2
@@ -151,3 +153,25 @@ def drop_background(hulls: list[np.ndarray], flow: np.ndarray, hom: np.ndarray |
         else:
             kept.append(hull)
     return kept, dropped
+
+
+@dataclass
+class MovingHulls:
+    """What moves between a frame pair by the labels' rule: the hulls kept, and what made them."""
+
+    hulls: list[np.ndarray]  # convex hulls (N, 2) in the frame's pixels, background dropped
+    dropped: dict[str, int]  # hulls taken for background, per limit of BACKGROUND_LIMITS
+    flow: np.ndarray  # the flow the hulls were found in: the camera's motion taken out where it was
+    camera: np.ndarray | None  # the camera's motion H (3, 3) fitted to the flow as measured; None with camera: still
+    compensated: bool  # whether the camera's motion was taken out
+
+
+def moving_hulls(flow: np.ndarray, frame: np.ndarray, cfg: PseudoLabelConfig) -> MovingHulls:
+    """The pseudo labels' rule on one frame pair's ``flow`` (as measured, on ``frame``'s pixels): the camera's
+    motion fitted and taken out (:func:`camera_motion`, :func:`object_flow`), the movers split into hulls
+    (:func:`frame_hulls`), and what is background dropped (:func:`drop_background`). The pseudo labels and
+    OPA's movers (opa.model.movers) both call this, so the two find moving objects alike."""
+    hom = camera_motion(flow, cfg)
+    rest, compensated = object_flow(flow, cfg, hom)
+    hulls, dropped = drop_background(frame_hulls(rest, frame, cfg), flow, hom, cfg)
+    return MovingHulls(hulls, dropped, rest, hom, compensated)

@@ -85,8 +85,8 @@ from opa.data.clips import resize_frame
 from opa.io import atomic_write_json, read_json
 from opa.motion.figures import write_viz
 from opa.motion.flow import FlowConfig, FlowFn, flow_fn, raft_weights_path
-from opa.motion.hulls import (BACKGROUND_LIMITS, camera_motion, drop_background, flow_at_model_size, frame_hulls,
-                              hulls_from_flow, object_flow, rasterize_hull, xywh)
+from opa.motion.hulls import (BACKGROUND_LIMITS, drop_background, flow_at_model_size, hulls_from_flow, moving_hulls,
+                              rasterize_hull, xywh)
 from opa.motion.quality import split_quality
 from opa.motion.split import SplitConfig
 
@@ -193,11 +193,10 @@ def label_video(st: store.Store, rec: store.VideoRecord, cfg: PseudoLabelConfig,
         cur = resize_frame(stored[t], size)
         t0 = time.perf_counter()
         raw = flow_at_model_size(stored[t], stored[t + cfg.gap], cfg, flow)
-        hom = camera_motion(raw, cfg)
-        f, compensated = object_flow(raw, cfg, hom)
         flow_s += time.perf_counter() - t0
-        moved += compensated
-        hulls, gone = drop_background(frame_hulls(f, cur, cfg), raw, hom, cfg)
+        found = moving_hulls(raw, cur, cfg)
+        moved += found.compensated
+        hulls, gone = found.hulls, found.dropped
         for k, n in gone.items():
             dropped[k] += n
         anns = []
@@ -208,8 +207,8 @@ def label_video(st: store.Store, rec: store.VideoRecord, cfg: PseudoLabelConfig,
                 anns.append({"segmentation": store.encode_mask(mask), "area": int(mask.sum()), "bbox": box})
         entry = {"frame": t, "hulls": [h.tolist() for h in hulls], "annotations": anns, "dropped": gone}
         if cfg.split != "none":  # kept so the quality report compares both rules on the same flow (and limits)
-            paper, _ = drop_background(hulls_from_flow(f, cfg.threshold_px, cfg.min_area_px, cfg.connectivity),
-                                       raw, hom, cfg)
+            paper, _ = drop_background(hulls_from_flow(found.flow, cfg.threshold_px, cfg.min_area_px,
+                                                       cfg.connectivity), raw, found.camera, cfg)
             entry["paper_hulls"] = [h.tolist() for h in paper]
         frames.append(entry)
     return {"video": rec.name, "config": _fingerprint(cfg), "width": rec.width, "height": rec.height,

@@ -6,11 +6,11 @@ segmenter: {include: segmenter-cpu.yaml}
 # No augmentation (augment.* off): mirroring and colour jitter lowered mask AP at the quickstart's budget
 # (docs/results.md, "The relational D at 0.8 on the own look, augmenting the segmenter").
 precision: auto
-steps: 600
+steps: 450
 batch_size: 4
 optimizer: adam
 lr: 0.0003
-warmup_steps: 50
+warmup_steps: 30
 # steps: the cosine runs over each round's steps, so a seed names one segmenter on a machine kind; `budget` (the
 # time share too) reads the clock, which moves the rate run to run (docs/results.md, "Pre-training bounded by steps").
 schedule: steps
@@ -25,10 +25,12 @@ eval_frames: 160
 viz: 6
 curve_every: 150
 curve_frames: 100
-# Round 2 fine-tunes on round 1's confident detections of objects motion never showed.
+# Round 2 fine-tunes 150 steps on round 1's confident detections of objects motion never showed, beside the motion
+# masks: mask AP50 0.724 own, 0.517 unseen over three seeds, against 0.644 and 0.452 for one round of 600 steps in
+# about the same minutes (docs/results.md, "Two rounds in the budget of one").
 rounds: 2
 self_train:
   score: 0.8
   overlap: 0.3
   every: 2
-  steps: 250
+  steps: 150

@@ -6,17 +6,14 @@
 # (112 px, frames 4, 6, 8, 10) on the test split and on 16 videos of the unseen look.
 simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
 unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
-# The segmenter: configs/pretrain-seg-cpu.yaml's, in one round of 600 steps (about 13 minutes on a 2-core CPU without
-# bfloat16 units), so one seed gives one segmenter. Over three seeds 600 steps beat 320: mask AP50 0.644 against 0.498
-# own, 0.452 against 0.341 unseen; past about 500 the still objects are unlearnt (docs/results.md, "Six hundred steps of
-# pre-training", "The segmenter's ceiling"). max_minutes is a safety net for a slower machine (said when it acts).
+# The segmenter: configs/pretrain-seg-cpu.yaml's two rounds, 450 steps on the motion masks then 150 on them and round
+# 1's confident detections (about 13 minutes on a 2-core CPU without bfloat16 units), so one seed gives one segmenter
+# (docs/results.md, "Two rounds in the budget of one"). max_minutes is a safety net for a slower machine (shared by the
+# rounds as their steps are; said when it acts).
 pretrain:
   include: pretrain-seg-cpu.yaml
   accelerator: cpu
-  rounds: 1
-  steps: 600
-  max_minutes: 20.0
-  warmup_steps: 30
+  max_minutes: 24.0
   val_every: 100
   viz: 4
   eval_every: 2

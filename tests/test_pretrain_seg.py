@@ -187,6 +187,23 @@ def test_a_budgeted_schedule_ends_a_round_the_time_bound_stops_early_at_learning
     assert lr_at("budget", 5, spent=0.5) == lr_at("steps", 5, spent=0.5)  # warm-up counts steps only
 
 
+def test_lr_end_is_where_the_cosine_ends_and_a_bad_one_is_refused():
+    # The ceiling run's segmenter was best near step 500 of a 2000-step cosine, its learning rate still high.
+    from opa.segmenter.pretrain import SegmenterModule
+
+    def lr_at(step: int, **kw) -> float:
+        module = SegmenterModule(_cfg(steps=100, warmup_steps=10, lr=1e-3, **kw))
+        return 1e-3 * module.configure_optimizers()["lr_scheduler"]["scheduler"].lr_lambdas[0](step)
+
+    assert lr_at(100) == 0.0
+    assert lr_at(100, lr_end=0.5) == pytest.approx(0.5e-3)
+    assert lr_at(55, lr_end=0.5) == pytest.approx(0.75e-3)  # half-way down the cosine
+    assert lr_at(10, lr_end=1.0) == lr_at(100, lr_end=1.0) == pytest.approx(1e-3)  # held after warm-up
+    assert lr_at(5, lr_end=0.5) == lr_at(5)  # warm-up is the same
+    with pytest.raises(ValueError, match="lr_end"):
+        _cfg(lr_end=1.5)
+
+
 def test_a_self_training_round_with_nothing_to_learn_hands_on_the_last_segmenter(tiny_labels, tmp_path, monkeypatch):
     from opa.segmenter import self_train
     from opa.segmenter.config import SelfTrainConfig

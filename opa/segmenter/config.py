@@ -58,7 +58,8 @@ class PretrainSegConfig(RunConfig):
     grad_clip: float = option(10.0, "gradient norm clip (a random-init Mask R-CNN's first steps are violent); 0: off")
     skip_empty: bool = option(True, "train only on frames with a pseudo mask (Detectron2's default, as the authors')")
     weight_decay: float = option(1e-4, "weight decay")
-    warmup_steps: int = option(100, "linear warm-up, then cosine decay to 0")
+    warmup_steps: int = option(100, "linear warm-up, then cosine decay to lr_end x lr")
+    lr_end: float = option(0.0, "the share of lr the cosine ends at (0: it decays to 0; 1: lr held after warm-up)")
     schedule: Literal["steps", "budget"] = option(
         "steps", "how far the cosine decay has gone: steps = the share of the round's steps taken; budget = that or "
         "the share of its max_minutes spent, whichever is larger, so a round the time bound stops early still "
@@ -88,5 +89,7 @@ class PretrainSegConfig(RunConfig):
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise ValueError(f"max_minutes must be positive (or unset), got {self.max_minutes}")
+        if not 0 <= self.lr_end <= 1:
+            raise ValueError(f"lr_end must be in [0, 1], got {self.lr_end}")
         if self.schedule not in ("steps", "budget"):
             raise ValueError(f"schedule must be steps or budget, got {self.schedule!r}")

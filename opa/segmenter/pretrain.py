@@ -95,8 +95,8 @@ class SegmenterModule(L.LightningModule):
         def factor(step: int) -> float:
             if step < warm:
                 return (step + 1) / warm
-            return 0.5 * (1 + math.cos(math.pi * min(1.0, max((step - warm) / max(1, total - warm),
-                                                                 self._budget_spent()))))
+            done = min(1.0, max((step - warm) / max(1, total - warm), self._budget_spent()))
+            return self.cfg.lr_end + (1 - self.cfg.lr_end) * 0.5 * (1 + math.cos(math.pi * done))
 
         sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

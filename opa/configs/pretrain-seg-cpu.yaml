@@ -11,6 +11,9 @@ batch_size: 4
 optimizer: adam
 lr: 0.0003
 warmup_steps: 30
+# Each round's cosine ends at 0.85 of lr, as the ceiling run's first 450 steps did: ending at 0 scored lower on the
+# two seeds tried (docs/results.md, "Two rounds in the budget of one").
+lr_end: 0.85
 # steps: the cosine runs over each round's steps, so a seed names one segmenter on a machine kind; `budget` (the
 # time share too) reads the clock, which moves the rate run to run (docs/results.md, "Pre-training bounded by steps").
 schedule: steps

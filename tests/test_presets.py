@@ -37,7 +37,7 @@ def test_the_quickstarts_training_is_the_cpu_config():
     assert quick["model"] == cpu["model"] and quick["staged"] == cpu["staged"] and quick["clips"] == cpu["clips"]
 
 
-def test_the_quickstarts_pretraining_is_the_cpu_pretraining_with_fewer_steps():
+def test_the_quickstarts_pretraining_is_the_cpu_pretraining_with_a_safety_net():
     quick = config_lib.to_dict(QuickstartConfig().pretrain)
     seg_cpu = config_lib.to_dict(config_lib.load(PretrainSegConfig, ROOT / "configs" / "pretrain-seg-cpu.yaml"))
     raw = yaml.safe_load((PRESETS / "quickstart.yaml").read_text())["pretrain"]

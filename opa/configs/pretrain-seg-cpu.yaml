@@ -29,8 +29,7 @@ viz: 6
 curve_every: 150
 curve_frames: 100
 # Round 2 fine-tunes 150 steps on round 1's confident detections of objects motion never showed, beside the motion
-# masks: mask AP50 0.724 own, 0.517 unseen over three seeds, against 0.644 and 0.452 for one round of 600 steps in
-# about the same minutes (docs/results.md, "Two rounds in the budget of one").
+# masks: they name the still objects one long round unlearns (docs/results.md, "Two rounds in the budget of one").
 rounds: 2
 self_train:
   score: 0.8

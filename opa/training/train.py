@@ -527,11 +527,11 @@ def train(root: str | Path, out: str | Path, cfg: TrainConfig, segmenter: str | 
     steps = int(trainer.global_step)
     cut_short = by_steps and steps < cfg.max_steps
     if cut_short and trainer.is_global_zero:
-        why = (f"max_minutes {cfg.max_minutes:g} stopped training" if cfg.max_minutes is not None
-               else "training stopped")
-        log(f"{out}: {why} at step {steps} of max_steps {cfg.max_steps}"
-            + ("; this machine is slower than the preset assumed (raise max_minutes to train every step)"
-               if cfg.max_minutes is not None else ""))
+        if cfg.max_minutes is not None:
+            log(f"{out}: max_minutes {cfg.max_minutes:g} stopped training at step {steps} of max_steps "
+                f"{cfg.max_steps}; this machine is slower than the preset assumed (raise max_minutes to train every step)")
+        else:
+            log(f"{out}: training stopped at step {steps} of max_steps {cfg.max_steps}")
     if trainer.is_global_zero:
         atomic_write_json(out / "run.json", {**run_info, "finished": True, "metrics": metrics,
                                              **({"cut_short": {"step": steps, "of": cfg.max_steps}}

@@ -66,14 +66,18 @@ class SegmenterModule(L.LightningModule):
             raise FloatingPointError(f"non-finite segmenter loss at step {self.global_step}: {', '.join(bad)}")
         return losses["L_seg"]
 
+    def on_train_start(self) -> None:
+        # Lightning keeps the modes it finds at fit; whatever ran before (scoring, loading) the segmenter trains in
+        # train mode, BatchNorm normalising each batch by its own statistics and learning the running ones from it.
+        self.segmenter.train()
+
     def validation_step(self, batch, batch_idx):
         images, targets = batch
-        # Mask R-CNN computes its losses in train mode only; the backbone's
-        # batch norm is frozen, so this changes no state.
-        was_training = self.segmenter.training
-        self.segmenter.train()
-        losses = self.segmenter.losses(images, targets)
-        self.segmenter.train(was_training)
+        # In Lightning's eval mode, so BatchNorm normalises with its running statistics and learns none from the
+        # val frames; in a forked random state, so the samplers' draws leave the training's own untouched. Watching
+        # (val_every) then never changes the segmenter a seed names.
+        with torch.random.fork_rng(devices=[]):
+            losses = self.segmenter.losses(images, targets)
         self.log("val/L_seg", losses["L_seg"], prog_bar=True, batch_size=len(targets), sync_dist=True)
 
     def _budget_spent(self) -> float:
@@ -133,7 +137,6 @@ class APCurve(L.Callback):
         if self.other is not None:
             point["other"] = evaluate_detector(detect_fn(module.segmenter, self.precision), self.other[0],
                                                self.other[1], self.size, progress=False)["all"]["mask"]["AP50"]
-        module.segmenter.train()
         self.points.append(point)
         atomic_write_json(self.path, {"frames": len(self.gt["images"]), "metric": "mask AP50", "points": self.points,
                                       **({"other": str(self.other[0])} if self.other is not None else {})})
@@ -199,6 +202,9 @@ def detect_fn(segmenter: Segmenter, precision: str = "32-true",
     CPU with bf16 units: bench/segmenter.py --data).
     """
     def detect(images: torch.Tensor):
+        # Eval mode while detecting, then the mode it found: a training that scores along the way (the AP curve, the
+        # "before" scores) must go on training BatchNorm, not normalise with statistics it no longer learns.
+        was_training = segmenter.training
         segmenter.eval()
         operating = segmenter.cfg
         if thresholds is not None:
@@ -209,6 +215,7 @@ def detect_fn(segmenter: Segmenter, precision: str = "32-true",
                 return segmenter.detect(images.to(device))
         finally:
             segmenter.cfg = operating
+            segmenter.train(was_training)
 
     return detect
 
@@ -236,8 +243,9 @@ def _train_round(root: Path, out: Path, cfg: PretrainSegConfig, labels: Path, in
     gen = torch.Generator().manual_seed(cfg.seed)
     train_loader = DataLoader(train, batch_size=cfg.batch_size, shuffle=True, drop_last=len(train) > cfg.batch_size,
                               collate_fn=collate_instances, num_workers=cfg.num_workers, generator=gen)
-    val_loader = (DataLoader(val, batch_size=cfg.batch_size, collate_fn=collate_instances,
-                             num_workers=cfg.num_workers) if val is not None and len(val) else None)
+    # Its own generator: each validation makes an iterator, which draws a seed from the global RNG otherwise.
+    val_loader = (DataLoader(val, batch_size=cfg.batch_size, collate_fn=collate_instances, num_workers=cfg.num_workers,
+                             generator=torch.Generator().manual_seed(cfg.seed)) if val is not None and len(val) else None)
 
     module = SegmenterModule(cfg)
     if init is not None:

@@ -33,7 +33,9 @@ def test_opa_train_terminal_has_the_project_lines_and_no_lightning_chatter(tiny_
         assert line in terminal, f"{line!r} missing from the terminal:\n{terminal}"
     logs = [(out / where / "logs" / "lightning.log").read_text() for where in ("pretrain-seg", ".")]
     assert all("litlogger" in text and "GPU available" in text for text in logs)
-    assert "in eval mode" in logs[0]  # the pre-training's Mask R-CNN has its frozen batch norms in eval mode
+    # Pre-training trains every module in train mode, BatchNorm included, however it was scored before: Lightning
+    # keeps the modes it finds and says so in this line (a frozen segmenter in OPA's training is in eval mode on purpose).
+    assert "in eval mode" not in logs[0]
 
 
 def test_only_lightnings_own_warnings_go_to_the_file(tmp_path):

@@ -298,6 +298,27 @@ def empty_torch_home(tmp_path, monkeypatch) -> Path:
     return tmp_path / "hub" / "checkpoints"
 
 
+def test_a_random_backbone_without_batch_statistics_computes_the_same_in_training_and_test():
+    # norm affine: no BatchNorm, no running statistics, so a batch of four 112 px frames normalises nothing
+    # differently at test time than it trained; the network still learns through the norm's parameters.
+    seg = tiny_segmenter(norm="affine")
+    assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in seg.modules())
+    assert not any(k.endswith(("running_mean", "running_var")) for k in seg.state_dict())
+    images, targets = squares_scene()
+    seg.eval()
+    features = seg.model.backbone(images)
+    seg.train()
+    assert all(torch.equal(features[k], v) for k, v in seg.model.backbone(images).items())
+    seg.losses(images, targets)["L_seg"].backward()
+    norms = [m for m in seg.model.backbone.body.modules() if type(m).__name__ == "_Affine"]
+    assert norms and all(m.weight.grad is not None and m.weight.grad.abs().sum() > 0 for m in norms[:3])
+
+
+def test_a_norm_other_than_batchnorm_under_pretrained_weights_is_refused():
+    with pytest.raises(ValueError, match="init none"):
+        SegmenterConfig(init="imagenet", norm="affine")
+
+
 def test_coco_init_needs_resnet50():
     with pytest.raises(ValueError, match="resnet50"):
         build_segmenter(SegmenterConfig(backbone="resnet18", init="coco"))

@@ -12,3 +12,6 @@ rois_per_image: 64
 size_divisible: 16
 box_head_width: 256
 mask_head_width: 128
+# A learnt scale and shift in place of BatchNorm: at four frames a batch, BatchNorm's batch statistics cost 0.14 of
+# mask AP50 on the own look (docs/results.md, "BatchNorm in pre-training").
+norm: affine

@@ -95,6 +95,10 @@ class SegmenterConfig:
     weights: str | None = option(
         None, "local weights file: a full Mask R-CNN state dict (init coco) or a backbone state dict (init imagenet); "
         "unset: torchvision's file in its cache, TORCH_HOME/hub/checkpoints (never downloaded)")
+    norm: Literal["batch", "affine"] = option(
+        "batch", "the backbone's normalisation under init none (pretrained backbones keep frozen BatchNorm): batch: "
+        "BatchNorm, each batch's statistics in training, their running average in test; affine: a learnt scale "
+        "and shift per channel, no statistics, one computation in training and test (for batches of a few frames)")
     image_size: int = option(112, "images are resized so that their longer side is this many pixels")
     size_divisible: int = option(32, "the batch is zero-padded to a multiple of this (32 keeps FPN strides exact)")
     trainable_backbone_layers: int = option(
@@ -125,6 +129,9 @@ class SegmenterConfig:
              "the whole scene), never kept; an image with nothing smaller has no detection. 1: keep every box")
 
     def __post_init__(self) -> None:
+        if self.norm != "batch" and self.init != "none":
+            raise ValueError(f"norm {self.norm!r} is for a random backbone (init none); init {self.init!r} keeps "
+                             f"its weights' frozen BatchNorm")
         if self.image_size < 32:
             raise ValueError(f"image_size must be at least 32, got {self.image_size}")
         if self.size_divisible < 1:
@@ -494,9 +501,29 @@ def _weights_path(cfg: SegmenterConfig) -> Path:
     return path
 
 
+class _Affine(nn.Module):
+    """``norm: affine``: BatchNorm's learnt scale and shift per channel, without its statistics."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * self.weight[:, None, None] + self.bias[:, None, None]
+
+
+def _norm_layer(cfg: SegmenterConfig):
+    """The backbone's norm_layer (None: the backbone's own BatchNorm)."""
+    if cfg.init != "none":
+        return FrozenBatchNorm2d
+    return _Affine if cfg.norm == "affine" else None
+
+
 def _build_model(cfg: SegmenterConfig) -> MaskRCNN:
     """The architecture, randomly initialised (nothing is downloaded: weights=None throughout)."""
     pretrained = cfg.init != "none"
+    norm = _norm_layer(cfg)
     if cfg.backbone == "mobilenet_v3":
         # As torchvision's builders: frozen BatchNorm under pretrained weights, trainable
         # otherwise (None = MobileNetV3's own BatchNorm settings), and a random backbone
@@ -506,7 +533,7 @@ def _build_model(cfg: SegmenterConfig) -> MaskRCNN:
             raise ValueError(f"trainable_backbone_layers for mobilenet_v3 must be in 0..6, got {trainable}")
         backbone = mobilenet_backbone(
             backbone_name="mobilenet_v3_large", weights=None, fpn=True,
-            norm_layer=FrozenBatchNorm2d if pretrained else None, trainable_layers=trainable)
+            norm_layer=norm, trainable_layers=trainable)
         levels = _MOBILENET_LEVELS
         sizes = (tuple(cfg.anchor_sizes),) * len(levels)
     else:
@@ -515,7 +542,7 @@ def _build_model(cfg: SegmenterConfig) -> MaskRCNN:
             raise ValueError(f"trainable_backbone_layers for {cfg.backbone} must be in 0..5, got {trainable}")
         backbone = resnet_fpn_backbone(
             backbone_name=cfg.backbone, weights=None,
-            norm_layer=FrozenBatchNorm2d if pretrained else nn.BatchNorm2d, trainable_layers=trainable)
+            norm_layer=norm or nn.BatchNorm2d, trainable_layers=trainable)
         levels = _RESNET_LEVELS
         sizes = tuple((s,) for s in cfg.anchor_sizes)
     pooled = [name for name in levels if name != "pool"]  # RoIs are pooled from the strided levels only

@@ -130,6 +130,18 @@ def test_a_segmenter_with_other_head_widths_is_refused_naming_the_setting(tmp_pa
     assert all(torch.equal(v, seg.state_dict()[k]) for k, v in model.segmenter.state_dict().items())
 
 
+def test_a_segmenter_of_the_other_norm_is_refused_naming_it(tmp_path):
+    # A segmenter.pt pre-trained before the CPU presets' norm affine (BatchNorm, written without the setting) and
+    # a model built with the preset's: the error names the setting to use, not a list of missing keys.
+    batch = dataclasses.replace(_cfg().model.segmenter, init="none")
+    saved = {k: v for k, v in config_lib.to_dict(batch).items() if k != "norm"}
+    torch.save({"config": saved, "state_dict": build_segmenter(batch).state_dict()}, tmp_path / "segmenter.pt")
+    with pytest.raises(ValueError, match=r"segmenter norm is 'batch' but the model config says 'affine' "
+                                         r"\(set model.segmenter.norm=batch\)"):
+        load_segmenter_weights(OPA(_cfg("model.segmenter.init=none", "model.segmenter.norm=affine").model),
+                               tmp_path / "segmenter.pt")
+
+
 def test_a_segmenter_pt_loads_alone_with_its_own_settings_and_anything_else_is_refused(seg_dir, tmp_path):
     # diagnostics/segmenter_ap.py scores a segmenter.pt on any data set, with no model config to fit it into.
     narrow = dataclasses.replace(_cfg().model.segmenter, box_head_width=64, mask_head_width=32)

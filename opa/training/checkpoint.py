@@ -142,7 +142,7 @@ def load_segmenter_weights(model: Any, path: str | Path) -> Path:
     # The settings that give the weights their shapes (and the frame size they were trained at); a file
     # older than a setting was made with its default.
     saved = {**config_lib.to_dict(type(model.cfg.segmenter)()), **saved}
-    for key in ("backbone", "image_size", "box_head_width", "mask_head_width"):
+    for key in ("backbone", "norm", "image_size", "box_head_width", "mask_head_width"):
         if saved[key] != ours[key]:
             raise ValueError(f"{path}: segmenter {key} is {saved[key]!r} but the model config says {ours[key]!r} "
                              f"(set model.segmenter.{key}={saved[key]})")

@@ -253,9 +253,10 @@ def test_watching_a_pre_training_leaves_its_segmenter_as_it_would_be(tiny_labels
     # Validating more often, or drawing the AP curve, is watching: the segmenter a seed names must not depend on it.
     # A validation pass that drew from the training's random numbers (its loader's seed, Mask R-CNN's samplers) or
     # folded the val frames into BatchNorm's statistics would make the quickstart's segmenter another than the preset's.
-    runs = {"watched": _cfg(val_every=1, curve_every=1, curve_frames=2), "unwatched": _cfg(val_every=4)}
+    runs = {"watched": _cfg(val_every=1, curve_every=1, curve_frames=2, viz=0, precision="32-true"),
+            "unwatched": _cfg(val_every=4, viz=0, precision="32-true")}
     for name, cfg in runs.items():
-        pretrain_segmenter(tiny_labels, tmp_path / name, _with(cfg, viz=0, precision="32-true"), log=lambda m: None)
+        pretrain_segmenter(tiny_labels, tmp_path / name, cfg, log=lambda m: None)
     a, b = (torch.load(tmp_path / name / "segmenter.pt", weights_only=True)["state_dict"] for name in runs)
     assert a.keys() == b.keys()
     assert [k for k in a if not torch.equal(a[k], b[k])] == []
@@ -263,9 +264,3 @@ def test_watching_a_pre_training_leaves_its_segmenter_as_it_would_be(tiny_labels
     tracked = {int(v) for k, v in a.items() if k.endswith("num_batches_tracked")}
     assert tracked == {4}
     assert json.loads((tmp_path / "watched" / "ap_curve.json").read_text())["points"]
-
-
-def _with(cfg, **kw):
-    import dataclasses
-
-    return dataclasses.replace(cfg, **kw)

@@ -156,7 +156,7 @@ def test_augmented_pre_training_trains_on_the_augmented_frames_and_repeats(tiny_
         pretrain_segmenter(tiny_labels, tmp_path / name, _cfg(steps=2, viz=0, eval_every=100, **kw), log=lambda m: None)
         return torch.load(tmp_path / name / "segmenter.pt", weights_only=False)["state_dict"]
 
-    aug = AugmentConfig(flip=1.0, brightness=0.4, hue=0.1)
+    aug = AugmentConfig(flip=1.0, scale=0.25, brightness=0.4, hue=0.1)
     plain, once, again = weights("plain"), weights("aug", augment=aug), weights("aug2", augment=aug)
     assert all(torch.equal(once[k], again[k]) for k in once)
     assert any(not torch.equal(plain[k], once[k]) for k in plain if plain[k].is_floating_point())

@@ -3,8 +3,6 @@
 # precision auto: bf16 only where the CPU has bfloat16 units (AMX, AVX512-BF16), where it is faster
 # (bench/segmenter.py); without them bf16 is slower than float32.
 segmenter: {include: segmenter-cpu.yaml}
-# No augmentation (augment.* off): mirroring and colour jitter lowered mask AP at the quickstart's budget
-# (docs/results.md, "The relational D at 0.8 on the own look, augmenting the segmenter").
 precision: auto
 steps: 450
 batch_size: 4
@@ -36,3 +34,13 @@ self_train:
   overlap: 0.3
   every: 2
   steps: 150
+# Training frames mirrored, zoomed by up to a quarter and colour-jittered, so that an object is learnt from its shape
+# more than from the training look's colours and sizes: higher mask AP on both looks over three seeds
+# (docs/results.md, "Augmented pre-training").
+augment:
+  flip: 0.5
+  scale: 0.25
+  brightness: 0.4
+  contrast: 0.4
+  saturation: 0.4
+  hue: 0.1

@@ -1,15 +1,15 @@
 # opa quickstart's defaults: opa/quickstart.py reads them from this file (shipped in the package), so this is the
 # one copy; `opa quickstart --config FILE` with a copy of it, or key=value, changes them.
 # Under 30 minutes on a 2-core CPU: 80 simulated videos of 16 frames in the hard look (56 train / 8 val / 16 test),
-# a segmenter pre-trained (one round), then OPA, OPA-oracle, no-factor, no-factor-GT and SimVP trained with
+# a segmenter pre-trained (two rounds), then OPA, OPA-oracle, no-factor, no-factor-GT and SimVP trained with
 # configs/cpu.yaml's settings, and every model evaluated with copy-last and two ceilings by the paper's protocol
 # (112 px, frames 4, 6, 8, 10) on the test split and on 16 videos of the unseen look.
 simulate: {videos: 80, frames: 16, size: 224, workers: 2, seed: 0, splits: "0.7,0.1,0.2", look: hard}
 unseen: {videos: 16, frames: 16, size: 224, workers: 2, seed: 1000, splits: "0,0,1", look: unseen}
-# The segmenter: configs/pretrain-seg-cpu.yaml's two rounds, 450 steps on the motion masks then 150 on them and round
-# 1's confident detections (about 13 minutes on a 2-core CPU without bfloat16 units), so one seed gives one segmenter
-# (docs/results.md, "Two rounds in the budget of one"). max_minutes is a safety net for a slower machine (shared by the
-# rounds as their steps are; said when it acts).
+# The segmenter: configs/pretrain-seg-cpu.yaml's two rounds on augmented frames, 450 steps on the motion masks then 150
+# on them and round 1's confident detections (about 14 minutes on a 2-core CPU without bfloat16 units), so one seed
+# gives one segmenter (docs/results.md, "Two rounds in the budget of one"). max_minutes is a safety net for a slower
+# machine (shared by the rounds as their steps are; said when it acts).
 pretrain:
   include: pretrain-seg-cpu.yaml
   accelerator: cpu

@@ -35,8 +35,8 @@ self_train:
   every: 2
   steps: 150
 # Training frames mirrored, zoomed by up to a quarter and colour-jittered, so that an object is learnt from its shape
-# more than from the training look's colours and sizes: higher mask AP on both looks over three seeds
-# (docs/results.md, "Augmented pre-training").
+# more than from the training look's colours and sizes: higher mask AP on both looks over three seeds, the zoom
+# buying it (docs/results.md, "Augmented pre-training").
 augment:
   flip: 0.5
   scale: 0.25

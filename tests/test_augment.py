@@ -39,7 +39,7 @@ def test_colour_jitter_changes_the_pixels_and_nothing_else():
     assert torch.equal(target["boxes"], target0["boxes"]) and torch.equal(target["masks"], target0["masks"])
 
 
-def test_a_zoomed_frame_scales_its_objects_about_the_centre_and_drops_those_zoomed_out():
+def test_a_zoomed_frame_scales_its_box_and_mask_about_the_centre_and_fills_the_border():
     frames = _Frames()
     torch.manual_seed(0)
     seen = set()

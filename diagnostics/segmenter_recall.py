@@ -2,7 +2,8 @@
 
 For the test clips' input frames (the paper's protocol: frame 4 of 4, 6, 8, 10), the objects whose centre
 moves more than 0.5 px by the last predicted frame, and how many of them the top 6 detections scoring at
-least each threshold match (box IoU >= 0.5, one to one): what OPA's entities can be at ``model.min_score``.
+least each threshold match (box IoU >= 0.5, one to one): what OPA's entities can be at ``model.min_score``;
+then, at the first threshold (OPA's 0.9), how many are matched by the objects' box area (small ones are missed).
 
     python diagnostics/segmenter_recall.py --checkpoint QS/runs/opa/checkpoints/last.ckpt --data QS/data \\
         [--segmenter QS/runs/pretrain-seg/segmenter.pt]
@@ -22,6 +23,7 @@ from opa.data.clips import ClipConfig, ClipDataset, collate_clips
 from opa.evaluation.objects import match_objects, moved_objects
 
 THRESHOLDS = (0.9, 0.7, 0.5, 0.3, 0.0)
+AREAS = (100.0, 200.0)  # box area bins, px^2 at the clips' size: under 10 x 10 px, under 14 x 14, the rest
 
 
 def main() -> None:
@@ -39,6 +41,7 @@ def main() -> None:
     ds = ClipDataset(args.data, args.split, clips)
     found = {t: [0, 0] for t in THRESHOLDS}
     moving = total = 0
+    by_area = [[0, 0] for _ in range(len(AREAS) + 1)]
     last = clips.horizon
     with torch.no_grad():
         for batch in DataLoader(ds, batch_size=8, collate_fn=collate_clips):
@@ -55,10 +58,21 @@ def main() -> None:
                     pairs = match_objects(d.boxes.float(), top & (d.scores >= t), gt["boxes"][b, 0].float(), seen)
                     found[t][0] += sum(1 for _, o in pairs if bool(moves[o]))
                     found[t][1] += len(pairs)
+                    if t == THRESHOLDS[0]:
+                        matched = {o for _, o in pairs}
+                        boxes = gt["boxes"][b, 0].float()
+                        area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+                        for o in torch.nonzero(seen).flatten().tolist():
+                            k = sum(float(area[o]) >= a for a in AREAS)
+                            by_area[k][0] += o in matched
+                            by_area[k][1] += 1
     print(f"{args.data} ({args.split}): {moving} of {total} objects move; the top {args.entities} detections "
           f"scoring at least ... match:")
     for t in THRESHOLDS:
         print(f"  {t:.1f}: {found[t][0]}/{moving} of those that move, {found[t][1]}/{total} of all")
+    names = [f"under {AREAS[0]:.0f} px^2"] + [f"{a:.0f}-{b:.0f} px^2" for a, b in zip(AREAS, AREAS[1:])] + \
+        [f"{AREAS[-1]:.0f} px^2 and more"]
+    print(f"at {THRESHOLDS[0]}, by box area: " + ", ".join(f"{n} {m}/{k}" for n, (m, k) in zip(names, by_area)))
 
 
 if __name__ == "__main__":

@@ -195,6 +195,31 @@ def test_images_of_another_size_are_resized_and_boxes_mapped_back(seg):
     assert torch.allclose(f_back, torch.cat([d.features for d in dets]), atol=1e-5)
 
 
+def test_detect_size_detects_on_a_larger_copy_and_trains_at_image_size():
+    """detect_size: detections and patches as a segmenter of that image_size gives them, boxes in the input's
+    pixels; the losses as without it."""
+    images, targets = squares_scene()
+    scaled = tiny_segmenter(detect_size=96).eval()
+    at96, plain = tiny_segmenter(image_size=96).eval(), tiny_segmenter().eval()
+    for other in (at96, plain):
+        other.load_state_dict(scaled.state_dict())
+    with torch.no_grad():
+        dets, want = scaled.detect(images), at96.detect(images)
+        check_detections(dets, 2)
+        for d, w in zip(dets, want):
+            assert torch.allclose(d.boxes, w.boxes, atol=1e-4) and torch.allclose(d.features, w.features, atol=1e-5)
+        assert not torch.allclose(dets[0].features[0], plain.detect(images)[0].features[0], atol=1e-3)
+        f, _ = scaled.patches(images, [t["boxes"] for t in targets])
+        assert torch.allclose(f, at96.patches(images, [t["boxes"] for t in targets])[0], atol=1e-5)
+    losses = []
+    for s in (scaled, plain):
+        torch.manual_seed(0)
+        losses.append(s.losses(images, targets)["L_seg"].item())
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+    with pytest.raises(ValueError, match="detect_size"):
+        SegmenterConfig(**{**TINY, "detect_size": 16})
+
+
 def test_bad_inputs_are_clear_errors(seg):
     with pytest.raises(ValueError, match="RGB"):
         seg.detect(torch.rand(2, 1, SIZE, SIZE))

@@ -23,7 +23,10 @@ std, so frames go in exactly as the clip dataset gives them. (The authors fed RG
 frames to Detectron2 weights trained on BGR; torchvision's weights are RGB, so that
 defect cannot happen here.) Images are resized so that their longer side is
 ``image_size`` (a no-op for 112 px frames at the default), never to torchvision's
-800 px. Boxes going in and out are xyxy in pixels of the images as given.
+800 px; where ``detect_size`` is set, :meth:`detect`, :meth:`detect_targets` and
+:meth:`patches` resize to it instead (beyond the paper: a segmenter trained at a small
+size finds small objects better on a larger copy of the frame), while the losses stay at
+``image_size``. Boxes going in and out are xyxy in pixels of the images as given.
 
 The module's train/eval mode does not change what these functions compute (the
 proposal budgets are the same in both modes); it only switches BatchNorm when the
@@ -48,7 +51,7 @@ from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.models.detection.roi_heads import fastrcnn_loss, maskrcnn_loss
 from torchvision.models.detection.rpn import concat_box_prediction_layers
-from torchvision.models.detection.transform import resize_boxes
+from torchvision.models.detection.transform import GeneralizedRCNNTransform, resize_boxes
 from torchvision.ops import MultiScaleRoIAlign, boxes as box_ops
 from torchvision.ops.misc import FrozenBatchNorm2d
 
@@ -100,6 +103,10 @@ class SegmenterConfig:
         "BatchNorm, each batch's statistics in training, their running average in test; affine: a learnt scale "
         "and shift per channel, no statistics, one computation in training and test (for batches of a few frames)")
     image_size: int = option(112, "images are resized so that their longer side is this many pixels")
+    detect_size: int | None = option(
+        None, "where set, detect() and patches() resize images to this longer side instead of image_size (the "
+              "losses, and so training, stay at image_size): a larger copy of the frame shows small objects over "
+              "more feature cells. unset: image_size")
     size_divisible: int = option(32, "the batch is zero-padded to a multiple of this (32 keeps FPN strides exact)")
     trainable_backbone_layers: int = option(
         3, "backbone stages that train, from the top (resnet 0-5, mobilenet_v3 0-6); init none trains all")
@@ -134,6 +141,8 @@ class SegmenterConfig:
                              f"its weights' frozen BatchNorm")
         if self.image_size < 32:
             raise ValueError(f"image_size must be at least 32, got {self.image_size}")
+        if self.detect_size is not None and self.detect_size < 32:
+            raise ValueError(f"detect_size must be at least 32 (or unset), got {self.detect_size}")
         if self.size_divisible < 1:
             raise ValueError(f"size_divisible must be positive, got {self.size_divisible}")
         if not self.score_thresholds or any(not 0.0 <= t <= 1.0 for t in self.score_thresholds):
@@ -204,6 +213,9 @@ class Segmenter(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.model = model
+        t = model.transform
+        self._detect_transform = None if cfg.detect_size is None else GeneralizedRCNNTransform(
+            cfg.detect_size, cfg.detect_size, t.image_mean, t.image_std, size_divisible=t.size_divisible)
 
     # ---- public interface -------------------------------------------------------------
 
@@ -294,7 +306,10 @@ class Segmenter(nn.Module):
         imgs = _check_images(images, device)
         original_sizes = [(int(i.shape[-2]), int(i.shape[-1])) for i in imgs]
         prepared = None if targets is None else _prepare_targets(targets, original_sizes, device)
-        image_list, prepared = self.model.transform(imgs, prepared)
+        # Losses at the training size; detections and patches at detect_size where it is set.
+        transform = self.model.transform if targets is not None or self._detect_transform is None \
+            else self._detect_transform
+        image_list, prepared = transform(imgs, prepared)
         features = self.model.backbone(image_list.tensors)
         return _Encoded(image_list, features, original_sizes, prepared)
 

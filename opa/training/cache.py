@@ -82,7 +82,10 @@ def cache_key(model: OPA, manifest: Path, cfg: CacheConfig,
     for name, tensor in sorted(model.segmenter.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    settings = {"segmenter": config_lib.to_dict(model.cfg.segmenter), "patch": model.cfg.dynamics.patch_size,
+    segmenter = config_lib.to_dict(model.cfg.segmenter)
+    if segmenter.get("detect_size") is None:  # keys of caches made before the option existed stay valid
+        segmenter.pop("detect_size", None)
+    settings = {"segmenter": segmenter, "patch": model.cfg.dynamics.patch_size,
                 "oracle": model.oracle, "every": cfg.every, "splits": list(cfg.splits)}
     if cfg.bf16:  # keys of caches made before the option existed stay valid
         settings["bf16"] = True

@@ -264,3 +264,35 @@ def test_watching_a_pre_training_leaves_its_segmenter_as_it_would_be(tiny_labels
     tracked = {int(v) for k, v in a.items() if k.endswith("num_batches_tracked")}
     assert tracked == {4}
     assert json.loads((tmp_path / "watched" / "ap_curve.json").read_text())["points"]
+
+
+def test_self_labels_are_found_at_the_training_size_where_detect_size_is_larger(tiny_labels, tmp_path, monkeypatch):
+    """Round 2 trains at image_size on round 1's detections: they are found at image_size, not detect_size."""
+    from dataclasses import replace
+
+    from opa.segmenter import self_train
+    from opa.segmenter.config import SelfTrainConfig
+    from opa.segmenter.model import Segmenter
+    from opa.segmenter.pretrain import detect_fn
+    from opa.training.checkpoint import load_segmenter
+
+    real, used = self_train.write_self_labels, {}
+
+    def spy(labels, root, base, detect, *args, **kwargs):
+        used["detect"] = detect
+        return real(labels, root, base, detect, *args, **kwargs)
+
+    monkeypatch.setattr(self_train, "write_self_labels", spy)
+    out = tmp_path / "seg"
+    cfg = _cfg(segmenter=replace(TINY_SEG, detect_size=96), rounds=2, steps=2, viz=0, precision="32-true",
+               eval_frames=3, self_train=SelfTrainConfig(score=0.01, overlap=1.0, steps=1))
+    pretrain_segmenter(tiny_labels, out, cfg, log=lambda m: None)
+    round1 = load_segmenter(out / "round1" / "segmenter.pt")
+    assert round1.cfg.detect_size == 96  # the segmenter handed on detects at detect_size
+    images = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        labelled = used["detect"](images)
+        at_64 = detect_fn(Segmenter(replace(round1.cfg, detect_size=None), round1.model))(images)
+        at_96 = detect_fn(round1)(images)
+    assert torch.allclose(labelled[0].features, at_64[0].features, atol=1e-5)
+    assert not torch.allclose(labelled[0].features[0], at_96[0].features[0], atol=1e-3)

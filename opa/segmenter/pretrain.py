@@ -438,7 +438,9 @@ def pretrain_segmenter(root: str | Path, out: str | Path, cfg: PretrainSegConfig
         rounds.append(entry)
         init = rdir / "segmenter.pt"
         if r < cfg.rounds:
-            seg = _load_weights(build_segmenter(cfg.segmenter), init)
+            # Self-labels are found at the size the next round trains at, not at detect_size: labels found on the
+            # larger copy scored lower after round 2 (docs/results.md, "Detecting on a larger copy of the frame").
+            seg = _load_weights(build_segmenter(replace(cfg.segmenter, detect_size=None)), init)
             labels = out / f"round{r + 1}" / "labels_train.json"
             frames = cfg.self_train.frames
             read = round_steps[r] * cfg.batch_size * cfg.devices  # frames the next round's steps read

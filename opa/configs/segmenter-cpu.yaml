@@ -7,10 +7,6 @@
 backbone: resnet18
 init: none
 image_size: 112
-# Objects are found on the frame scaled to 144 px (training stays at 112): small and far objects span more feature
-# cells, and on four segmenters mask AP50 rose on both looks, most on the unseen one's far camera (docs/results.md,
-# "Detecting on a larger copy of the frame"). 144 is the best size on the own look's val split.
-detect_size: 144
 roi_sampling: 1
 rois_per_image: 64
 size_divisible: 16

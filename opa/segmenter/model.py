@@ -292,7 +292,8 @@ class Segmenter(nn.Module):
     def detect_and_losses(
         self, images: Tensor | Sequence[Tensor], targets: Sequence[dict[str, Tensor]]
     ) -> tuple[list[Detections], dict[str, Tensor]]:
-        """:meth:`detect` and :meth:`losses` of the same images from one backbone and RPN pass."""
+        """:meth:`detect` and :meth:`losses` of the same images from one backbone and RPN pass (at ``image_size``,
+        where the losses are, whatever ``detect_size`` says)."""
         enc = self._encode(images, targets)
         proposals, rpn_losses = self._propose(enc, with_losses=True)
         losses = self._total({**rpn_losses, **self._roi_losses(enc, proposals)})

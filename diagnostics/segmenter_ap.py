@@ -40,8 +40,7 @@ def main() -> None:
     for root in args.data:
         gt = ground_truth_coco(root, args.split, every=args.every)
         for size in sizes:
-            seg = saved if size == saved.cfg.detect_size else Segmenter(replace(saved.cfg, detect_size=size),
-                                                                         saved.model).eval()
+            seg = Segmenter(replace(saved.cfg, detect_size=size), saved.model).eval()
             report = evaluate_detector(detect_fn(seg), root, gt, seg.cfg.image_size, progress=False)
             at = f", detecting at {size or seg.cfg.image_size} px"
             print(format_ap(report, f"{args.segmenter} on {root} ({args.split}, {report['images']} frames{at})"))

@@ -17,6 +17,7 @@ import argparse
 
 import torch
 from torch.utils.data import DataLoader
+from torchvision.ops import box_area
 
 from opa.training.checkpoint import load_checkpoint, load_segmenter_weights
 from opa.data.clips import ClipConfig, ClipDataset, collate_clips
@@ -60,8 +61,7 @@ def main() -> None:
                     found[t][1] += len(pairs)
                     if t == THRESHOLDS[0]:
                         matched = {o for _, o in pairs}
-                        boxes = gt["boxes"][b, 0].float()
-                        area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+                        area = box_area(gt["boxes"][b, 0].float())
                         for o in torch.nonzero(seen).flatten().tolist():
                             k = sum(float(area[o]) >= a for a in AREAS)
                             by_area[k][0] += o in matched

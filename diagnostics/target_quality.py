@@ -4,7 +4,9 @@ On the test clips, OPA's training loss (``OPA.losses``: entities of the input fr
 detections associated as ``model.targets`` and ``model.association`` say) is run once; for every entity
 matched to a true object at the input frame (box IoU >= 0.5), each step's target centre is compared with
 that object's true centre. Printed per step, for the objects that move and those that stay: how many
-targets are missing, within 2 px, beyond 5 px, the median error, and the objects' true motion (px).
+targets are missing, within 2 px, beyond 5 px, the median error, and the objects' true motion (px). Then, for
+the objects that move, how much of their true motion D's boxes and the targets carry: the least-squares slope
+of each displacement from the input box on the true one (1: all of it; 0: none), and the mean distances.
 
     python diagnostics/target_quality.py --checkpoint QS/runs/opa/checkpoints/last.ckpt --data QS/data \\
         [--targets predicted|tracked|extrapolated]
@@ -42,6 +44,8 @@ def main() -> None:
     clips = ClipConfig()
     size = clips.size
     rows: list[tuple[bool, int, float | None, float]] = []  # moving, step, error (None: no target), true motion
+    # moving objects with a target: step, D's displacement, the target's, the true one (px, from the input box)
+    shifts: list[tuple[int, torch.Tensor, torch.Tensor, torch.Tensor]] = []
     with torch.no_grad():
         for batch in DataLoader(ClipDataset(args.data, args.split, clips), batch_size=8, collate_fn=collate_clips):
             gt = batch["gt"]
@@ -61,6 +65,10 @@ def main() -> None:
                         err = (float(torch.linalg.vector_norm(tgt["boxes"][b, e, :2].float() * size - true))
                                if bool(tgt["matched"][b, e]) else None)
                         rows.append((moving, k, err, motion))
+                        if moving and err is not None:
+                            start = outs[0]["boxes_in"][b, e, :2].float() * size
+                            shifts.append((k, out["boxes"][b, e, :2].float() * size - start,
+                                           tgt["boxes"][b, e, :2].float() * size - start, true - centres[b, 0, o]))
     print(f"{args.data} ({args.split}), targets {model.cfg.targets}, association {model.cfg.association}:")
     for moving in (True, False):
         for k in range(1, clips.horizon + 1):
@@ -73,6 +81,20 @@ def main() -> None:
                   f"{len(r) - len(errs)} without a target, {sum(x <= 2 for x in errs)} within 2 px, "
                   f"{sum(x > 5 for x in errs)} beyond 5 px, median error {median} px, "
                   f"true motion {statistics.mean(x[3] for x in r):.2f} px")
+    for k in range(1, clips.horizon + 1):
+        r = [x for x in shifts if x[0] == k]
+        if not r:
+            continue
+        d, t, true = (torch.stack([x[i] for x in r]) for i in (1, 2, 3))
+        energy = max(float((true * true).sum()), 1e-9)
+
+        def slope(x: torch.Tensor) -> float:
+            return float((x * true).sum()) / energy
+
+        def dist(x: torch.Tensor) -> float:
+            return float(torch.linalg.vector_norm(x, dim=-1).mean())
+        print(f"  moving objects, step {k}: slope on the true motion: D {slope(d):.2f}, targets {slope(t):.2f}; "
+              f"mean motion D {dist(d):.2f} px, targets {dist(t):.2f} px, true {dist(true):.2f} px")
 
 
 if __name__ == "__main__":

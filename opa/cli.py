@@ -244,8 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, required=True, help="checkpoint file, run folder (opa train --out) or file of opa export")
     p.add_argument("--baselines", default="copy-last",
                    help="comma-separated: copy-last, static (the model with D's boxes held), NAME=CHECKPOINT, a "
-                        "method name found as a run folder beside the checkpoint's, or the ceilings gt-shift and gt-shift-fill (they read the true "
-                        "future: what moving object pixels could buy at best) (default copy-last)")
+                        "method name found as a run folder beside the checkpoint's, or the ceilings gt-shift, gt-shift-inpaint and gt-shift-fill (they "
+                        "read the true future: what moving object pixels could buy at best) (default copy-last)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default RUN/eval-SPLIT)")
     for key in ("start", "stride", "horizon"):
         p.add_argument(f"--{key}", dest=f"clip_{key}", type=int, default=None, help=f"clips.{key}")

@@ -8,7 +8,8 @@ Stages, each skipped (or resumed) when its output is already there:
 4. train OPA, OPA-oracle, no-factor, no-factor-GT,   -> OUT/runs/<method>
    simvp
 5. evaluate them with copy-last and the ceilings     -> OUT/runs/opa/eval-test
-   (gt-shift, gt-shift-fill) on the test split
+   (gt-shift, gt-shift-inpaint, gt-shift-fill) on
+   the test split
 6. simulate a test set in a look training never saw  -> OUT/data-unseen
 7. evaluate them there too                           -> OUT/runs/opa/eval-unseen
 8. write the report                                  -> OUT/report.html

@@ -79,8 +79,8 @@ def test_gt_shift_moves_the_object_and_fill_repaints_what_it_uncovered():
 
     frames, gt = _moving_square()
     image, future = frames[:, 0], frames[:, 1:]
-    shifted = GroundTruthShift(fill=False).rollout(image, 2, {**gt, "future": future})
-    filled = GroundTruthShift(fill=True).rollout(image, 2, {**gt, "future": future})
+    shifted = GroundTruthShift("none").rollout(image, 2, {**gt, "future": future})
+    filled = GroundTruthShift("truth").rollout(image, 2, {**gt, "future": future})
     for k in range(2):
         truth = future[:, k]
         copy_err = ((image - truth).abs().amax(1) > 1e-4).sum()
@@ -90,7 +90,25 @@ def test_gt_shift_moves_the_object_and_fill_repaints_what_it_uncovered():
         assert torch.equal(shift_err[0], uncovered) and shift_err.sum() < copy_err
         assert torch.allclose(filled[k]["I_hat"], truth, atol=1e-4)  # pure translation: nothing left to miss
     with pytest.raises(ValueError, match="true future"):
-        GroundTruthShift().rollout(image, 2, gt)
+        GroundTruthShift("truth").rollout(image, 2, gt)
+
+
+def test_gt_shift_inpaint_fills_what_the_object_uncovered_from_the_background_around_it():
+    from opa.baselines.ceilings import CEILINGS, GroundTruthShift
+
+    frames, gt = _moving_square()
+    image, future = frames[:, 0], frames[:, 1:]
+    inpainted = CEILINGS["gt-shift-inpaint"]().rollout(image, 2, gt)  # reads no future frame
+    shifted = GroundTruthShift("none").rollout(image, 2, gt)
+    for k in range(2):
+        truth = future[:, k]
+        uncovered = gt["masks"][0, 0, 0] & ~gt["masks"][0, k + 1, 0]
+        err = (inpainted[k]["I_hat"] - truth).abs().amax(1)[0]
+        # The square's pixels are the truth's; where it left, the dark background around it, in 8 bits.
+        assert torch.equal(inpainted[k]["I_hat"][0][:, ~uncovered], shifted[k]["I_hat"][0][:, ~uncovered])
+        assert float(err[uncovered].max()) < 0.02 < float((shifted[k]["I_hat"] - truth).abs().amax(1)[0][uncovered].min())
+    with pytest.raises(ValueError, match="unknown fill"):
+        GroundTruthShift("psi")
 
 
 # ---- metrics on known values -------------------------------------------------------------
@@ -235,9 +253,10 @@ def test_copy_last_rows_need_no_checkpoint_and_unknown_baseline_is_an_error(runs
     with pytest.raises(ValueError, match="unknown baseline"):
         evaluate_run(tiny_labels, runs / "opa", ["cvp"], tmp_path, _eval_cfg(), log=QUIET)
     # The ceilings need no checkpoint either; on falling blocks moving the objects beats copying them.
-    rep = evaluate_run(tiny_labels, runs / "nofactor", ["copy-last", "gt-shift", "gt-shift-fill"], tmp_path / "c",
-                       _eval_cfg(), log=QUIET)["report"]["models"]
+    rep = evaluate_run(tiny_labels, runs / "nofactor", ["copy-last", "gt-shift", "gt-shift-inpaint", "gt-shift-fill"],
+                       tmp_path / "c", _eval_cfg(), log=QUIET)["report"]["models"]
     assert rep["gt-shift-fill"]["mse"]["mean"] < rep["gt-shift"]["mse"]["mean"] < rep["copy-last"]["mse"]["mean"]
+    assert rep["gt-shift-inpaint"]["mse"]["mean"] < rep["gt-shift"]["mse"]["mean"]
     paired = rep["gt-shift"]["mse_vs_copy_last"]
     assert paired["ratio"] == pytest.approx(rep["gt-shift"]["mse"]["mean"] / rep["copy-last"]["mse"]["mean"])
     assert paired["stderr"] > 0 and len(paired["per_step"]) == CLIPS.horizon

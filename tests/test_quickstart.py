@@ -34,7 +34,7 @@ def test_quickstart_runs_every_stage_then_skips_them(tmp_path, capsys):
     for ev in ("eval-test", "eval-unseen"):  # the training look's test split, and a look never trained on
         report = json.loads((out / "runs" / "opa" / ev / "metrics.json").read_text())
         assert list(report["models"]) == ["opa", "copy-last", "opa-oracle", "nofactor", "nofactor-gt", "simvp",
-                                          "gt-shift", "gt-shift-fill"]
+                                          "gt-shift", "gt-shift-inpaint", "gt-shift-fill"]
     assert json.loads((out / "data-unseen" / "manifest.json").read_text())["videos"][0]["name"].startswith("blocks-unseen")
     assert (out / "runs" / "opa" / "cache").is_dir()  # OPA trained staged
     assert "a look training never saw" in first.out

@@ -1,7 +1,7 @@
 """Ceilings: the best that moving each object's pixels can do, computed from the future's ground truth.
 
 Not predictors: they read the true future. In the same ``opa evaluate`` table as the models
-(``--baselines copy-last,gt-shift,gt-shift-fill``) they say how much of copy-last's error an
+(``--baselines copy-last,gt-shift,gt-shift-inpaint,gt-shift-fill``) they say how much of copy-last's error an
 object-centric predictor of OPA's kind (paste the input's object pixels at new boxes, Eq. 5;
 copy the background, Eq. 7; synthesise what was uncovered, Eq. 9) could remove on a data set:
 
@@ -11,17 +11,23 @@ copy the background, Eq. 7; synthesise what was uncovered, Eq. 9) could remove o
   translation, nothing synthesised: where an object left, I^t stays (Psi never paints).
 - ``gt-shift-fill``: ``gt-shift``, and the pixels an object uncovered (under some object's true
   mask at t and no object's at t+k) taken from the true frame t+k: perfect D and a perfect Psi.
+- ``gt-shift-inpaint``: ``gt-shift``, the uncovered pixels filled as OPA's G fills them
+  (``generator.fill: inpaint``: OpenCV's inpainting of I^t with every object's true mask at t, a
+  pixel wider, removed): perfect D and masks with G's own fill, so the gap from it to
+  ``gt-shift-fill`` is what the fill costs, and the gap from OPA to it what D and the masks cost.
 
-What neither can do is what a translated patch cannot show: rotation, the shading that changes
+What none of them can do is what a translated patch cannot show: rotation, the shading that changes
 with it, shadows that move with the object. Where ``gt-shift`` is near copy-last, those are
 where the error lies, and a model that only moves pixels cannot get far below copy-last there.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
+
+from opa.model.generator import GeneratorConfig, inpaint
 
 
 def _translate(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
@@ -37,8 +43,13 @@ def _translate(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
+Fill = Literal["none", "truth", "inpaint"]
+NAMES: dict[str, Fill] = {"gt-shift": "none", "gt-shift-fill": "truth", "gt-shift-inpaint": "inpaint"}
+
+
 class GroundTruthShift:
-    """``gt-shift`` (``fill=False``) and ``gt-shift-fill`` (``fill=True``): see the module docstring.
+    """``gt-shift`` (``fill="none"``), ``gt-shift-fill`` (``"truth"``) and ``gt-shift-inpaint`` (``"inpaint"``):
+    see the module docstring.
 
     ``rollout(image, steps, gt)`` needs the clip's ground truth with ``masks`` and, under
     ``"future"``, the true frames (B, K, 3, H, W) that ``opa evaluate`` passes to a model
@@ -49,17 +60,25 @@ class GroundTruthShift:
     needs_masks = True
     needs_future = True
 
-    def __init__(self, fill: bool = False):
+    def __init__(self, fill: Fill = "none"):
+        if fill not in NAMES.values():
+            raise ValueError(f"unknown fill {fill!r}; use one of {', '.join(NAMES.values())}")
         self.fill = fill
-        self.method = "gt-shift-fill" if fill else "gt-shift"
+        self.method = next(name for name, f in NAMES.items() if f == fill)
 
     def rollout(self, image: torch.Tensor, steps: int, gt: dict[str, Any] | None = None
                 ) -> list[dict[str, Any]]:
-        if gt is None or "masks" not in gt or "future" not in gt:
-            raise ValueError(f"{self.method} needs the ground-truth masks and the true future frames")
+        if gt is None or "masks" not in gt or (self.fill == "truth" and "future" not in gt):
+            raise ValueError(f"{self.method} needs the ground-truth masks"
+                             + (" and the true future frames" if self.fill == "truth" else ""))
         masks, centers = gt["masks"].float(), gt["centers"].float()
         present = gt["visible"] & gt["valid"][:, None]
         image = image.float()
+        was = (masks[:, 0] * present[:, 0, :, None, None]).amax(1, keepdim=True) > 0.5
+        filled = None
+        if self.fill == "inpaint":
+            hole = F.max_pool2d(was.float(), 3, stride=1, padding=1)[:, 0] > 0
+            filled = inpaint(image, hole, GeneratorConfig().inpaint_radius)  # as G fills by default
         outs = []
         for k in range(steps):
             t = k + 1  # clip frame 0 is the input (context 1)
@@ -71,13 +90,13 @@ class GroundTruthShift:
                 shift = torch.where(move[:, None], centers[:, t, o] - centers[:, 0, o], torch.zeros_like(centers[:, 0, o]))
                 m = _translate(masks[:, 0, o, None], shift) * masks[:, t, o, None] * move.float()[:, None, None, None]
                 pred = (1 - m) * pred + m * _translate(image, shift)
-            if self.fill:
-                was = (masks[:, 0] * present[:, 0, :, None, None]).amax(1, keepdim=True) > 0.5
+            if self.fill != "none":
                 now = (masks[:, t] * present[:, t, :, None, None]).amax(1, keepdim=True) > 0.5
                 uncovered = (was & ~now).float()
-                pred = (1 - uncovered) * pred + uncovered * gt["future"][:, k].float()
+                source = gt["future"][:, k].float() if filled is None else filled
+                pred = (1 - uncovered) * pred + uncovered * source
             outs.append({"I_hat": pred})
         return outs
 
 
-CEILINGS = {"gt-shift": lambda: GroundTruthShift(fill=False), "gt-shift-fill": lambda: GroundTruthShift(fill=True)}
+CEILINGS = {name: (lambda fill=fill: GroundTruthShift(fill)) for name, fill in NAMES.items()}

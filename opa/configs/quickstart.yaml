@@ -33,7 +33,7 @@ nofactor_minutes: 2.5
 simvp_minutes: 2.5
 baselines: opa-oracle,nofactor,nofactor-gt,simvp
 # Scored, not trained: they read the true future, to say what moving object pixels could buy at best.
-ceilings: gt-shift,gt-shift-fill
+ceilings: gt-shift,gt-shift-inpaint,gt-shift-fill
 # Every model is scored at the end of its budget (last.ckpt): best.ckpt is chosen on 8 validation clips, and a
 # staged run's validations compare cached detections with the live segmenter's (docs/results.md, "A slower host,
 # last.ckpt").

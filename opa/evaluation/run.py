@@ -3,7 +3,7 @@
 A model is named by a checkpoint file, an exported model (``opa export``) or a run folder
 (``opa train --out``; its ``checkpoints/best.ckpt``, else ``last.ckpt``). Baselines are ``copy-last`` (no
 training), ``static`` (the evaluated model with its D's boxes held: what D's motion is worth), the
-ceilings ``gt-shift`` and ``gt-shift-fill`` (``opa.baselines.ceilings``: they read the true
+ceilings ``gt-shift``, ``gt-shift-inpaint`` and ``gt-shift-fill`` (``opa.baselines.ceilings``: they read the true
 future, to bound what moving object pixels can buy), ``NAME=PATH``, or a bare ``NAME`` found as a run folder beside the
 evaluated run (``runs/opa`` and ``runs/nofactor``, as ``opa quickstart`` lays them out).
 """

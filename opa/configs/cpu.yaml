@@ -51,7 +51,9 @@ val_clips: {size: 112, starts: fixed, start: 4, stride: 2, context: 1, horizon: 
 # ema 0.98: the weights handed on are averaged over about 50 steps, steadier than the last ones (docs/results.md,
 # "Averaged weights, no joint steps on a frozen segmenter"); anneal 0.5: rates fall to zero over the second half of
 # the steps, so the run ends on settled weights (docs/results.md, "Empty slots skipped, and the learning rate annealed").
-optim: {lr_dynamics: 0.001, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99, ema: 0.98, anneal: 0.5}
+# lr_dynamics 3x the authors' (no-factor trains at it too): OPA better on the unseen look with each of three seeds
+# (docs/results.md, "Where OPA's gap lies now").
+optim: {lr_dynamics: 0.003, lr_generator: 0.001, lr_segmenter: 0.0001, decay: 0.99, ema: 0.98, anneal: 0.5}
 # Without --segmenter the segmenter is pre-trained first with pretrain-seg-cpu.yaml's settings.
 pretrain: {include: pretrain-seg-cpu.yaml}
 # Steps are the budget, so a seed names one model on a machine kind (docs/results.md, "Training bounded by steps");

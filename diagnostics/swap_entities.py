@@ -2,7 +2,7 @@
 
 docs/results.md, "The segmenter held still" (2026-12-18), has the answer this gave.
 
-Scores four models in one ``opa evaluate`` table: an oracle's D (trained on true objects) on the true
+Scores up to five models in one ``opa evaluate`` table: an oracle's D (trained on true objects) on the true
 objects and on the segmenter's detections, and OPA's D (trained on detections) on its detections and on
 the true objects. The checkpoints are used as trained; only where their entities come from is swapped.
 A fifth row, ``opa-G/true-motion``, is OPA's G given the true objects and, in place of D's, their true
@@ -79,7 +79,7 @@ def _fed(checkpoint: str, true_objects: bool, segmenter: str | None):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--oracle", help="an opa-oracle checkpoint (left out: OPA's two rows only)")
+    ap.add_argument("--oracle", help="an opa-oracle checkpoint (left out: OPA's three rows only)")
     ap.add_argument("--opa", required=True, help="an opa checkpoint")
     ap.add_argument("--data", required=True, help="a dataset folder with ground truth")
     ap.add_argument("--out", required=True, help="folder for metrics.json and metrics.md")

@@ -5,7 +5,8 @@ detections associated as ``model.targets`` and ``model.association`` say) is run
 matched to a true object at the input frame (box IoU >= 0.5), each step's target centre is compared with
 that object's true centre. Printed per step, for the objects that move and those that stay: how many
 targets are missing, within 2 px, beyond 5 px, the median error, and the objects' true motion (px). Then, for
-the objects that move, how much of their true motion D's boxes and the targets carry: the least-squares slope
+the objects that move, how much of their true motion D's boxes (as the loss sees them: no hold_below) and the
+targets carry: the least-squares slope
 of each displacement from the input box on the true one (1: all of it; 0: none), and the mean distances.
 
     python diagnostics/target_quality.py --checkpoint QS/runs/opa/checkpoints/last.ckpt --data QS/data \\

@@ -27,7 +27,7 @@ from typing import Any, Literal
 import torch
 import torch.nn.functional as F
 
-from opa.model.generator import GeneratorConfig, inpaint
+from opa.model.generator import GeneratorConfig, inpaint_around
 
 
 def _translate(x: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
@@ -75,10 +75,8 @@ class GroundTruthShift:
         present = gt["visible"] & gt["valid"][:, None]
         image = image.float()
         was = (masks[:, 0] * present[:, 0, :, None, None]).amax(1, keepdim=True) > 0.5
-        filled = None
-        if self.fill == "inpaint":
-            hole = F.max_pool2d(was.float(), 3, stride=1, padding=1)[:, 0] > 0
-            filled = inpaint(image, hole, GeneratorConfig().inpaint_radius)  # as G fills by default
+        # G's own fill (generator.fill: inpaint, its default radius) around the objects' true masks
+        filled = inpaint_around(image, was.float(), GeneratorConfig().inpaint_radius) if self.fill == "inpaint" else None
         outs = []
         for k in range(steps):
             t = k + 1  # clip frame 0 is the input (context 1)

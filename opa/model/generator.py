@@ -154,6 +154,14 @@ def inpaint(image: torch.Tensor, hole: torch.Tensor, radius: int) -> torch.Tenso
     return torch.from_numpy(np.stack(out)).to(image.device).permute(0, 3, 1, 2).float() / 255
 
 
+def inpaint_around(image: torch.Tensor, footprint: torch.Tensor, radius: int) -> torch.Tensor:
+    """``image`` (B, 3, H, W) inpainted (:func:`inpaint`) where ``footprint`` (B, 1, H, W; objects' masks, soft
+    or not) covers it, a pixel wider than its soft edges, so the inpainting reads only pixels no object covers:
+    filling from the object that left would paint it back as a smear."""
+    hole = F.max_pool2d((footprint > 0.05).float(), 3, stride=1, padding=1)[:, 0] > 0
+    return inpaint(image, hole, radius)
+
+
 def _normalise(masks: torch.Tensor) -> torch.Tensor:
     """Per-pixel object weights (B, N, 1, H, W) scaled so their sum never exceeds 1."""
     total = masks.sum(1, keepdim=True)
@@ -183,10 +191,7 @@ class Generator(nn.Module):
         if self.psi is not None:
             return torch.sigmoid(self.psi(torch.cat([i_obj, i_back], 1))), None
         if base is None:
-            # The footprints of every entity, a pixel wider than their soft edges, so the inpainting reads only
-            # pixels no object covers: filling from the object that left would paint it back as a smear.
-            hole = F.max_pool2d((footprint > 0.05).float(), 3, stride=1, padding=1)[:, 0] > 0
-            base = inpaint(image, hole, self.cfg.inpaint_radius)
+            base = inpaint_around(image, footprint, self.cfg.inpaint_radius)
         return base, base
 
     def _input_masks(self, image: torch.Tensor, seg_boxes: torch.Tensor, seg_masks: torch.Tensor, v: torch.Tensor
